@@ -1,0 +1,6 @@
+"""Placeholder while the foundation is assembled; replaced before this issue is resolved."""
+
+
+def simulate() -> None:
+    """Not yet available."""
+    raise NotImplementedError
