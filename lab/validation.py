@@ -1,168 +1,308 @@
-"""Turn pydantic validation errors into messages for people editing TOML files.
+"""Messages for people editing TOML files (rig files, skeleton definitions).
 
-Each problem becomes one line ``<file>: <key path>: <what was expected>, got <value>``,
-with key paths written as in the file (``cameras[1].width``) and, for an unknown key,
-the keys allowed at that place and the closest match.
+Pydantic validation errors become one line per problem,
+``<file>: <key path>: <what was expected>, got <value>``, with key paths written as in the
+file (``cameras[1].width``), the keys allowed at that place for an unknown key, the closest
+match as a suggestion, and the options of a choice. Alternatives of one union that all failed
+at the same key are merged into one line.
+
+Cross-field checks inside model validators collect their problems in a :class:`Problems`
+list and call :func:`raise_problems`, so several inconsistencies are reported together, each
+with its own key path.
 """
 
 from __future__ import annotations
 
 import difflib
+import re
+import tomllib
+import types
 import typing
-from typing import Any
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ValidationError
+from pydantic_core import PydanticCustomError
+
+__all__ = [
+    "Problems", "describe_toml_error", "describe_validation_error", "format_key_path",
+    "format_number", "raise_problems", "show_value", "suggest",
+]
+
+Loc = tuple[str | int, ...]
 
 
-def format_key_path(loc: tuple[Any, ...]) -> str:
-    """Render a pydantic error location as a TOML key path (``cameras[1].sim.focal_length_px``)."""
-    out = ""
-    for part in loc:
-        if isinstance(part, int):
-            out += f"[{part}]"
-        else:
-            out += ("." if out else "") + str(part)
-    return out or "(top level)"
+class Problems(list[tuple[Loc, str]]):
+    """(key path relative to the model being validated, message) pairs from cross-field checks."""
+
+    def add(self, loc: Loc, message: str) -> None:
+        """Record one problem at ``loc`` (e.g. ``("cameras", 0, "exposure_us")``)."""
+        self.append((loc, message))
 
 
-def _model_classes(annotation: Any) -> list[type[BaseModel]]:
-    """All pydantic model classes reachable in one type annotation (through Optional, list, dict...)."""
-    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
-        return [annotation]
-    found: list[type[BaseModel]] = []
-    for arg in typing.get_args(annotation):
-        found.extend(_model_classes(arg))
-    return found
+def raise_problems(problems: Problems) -> None:
+    """Raise one pydantic error carrying every collected problem with its own key path."""
+    if problems:
+        summary = "; ".join(f"{format_key_path(loc)}: {msg}" for loc, msg in problems)
+        raise PydanticCustomError("lab_problems", "{summary}",
+                                  {"summary": summary, "problems": list(problems)})
 
 
-def _models_at(root: type[BaseModel], loc: tuple[Any, ...]) -> list[type[BaseModel]]:
-    """The model classes that may describe the table at ``loc`` (empty when not a model)."""
-    current: list[type[BaseModel]] = [root]
-    for part in loc:
-        if isinstance(part, int):
-            continue  # list index: same element models
-        nxt: list[type[BaseModel]] = []
-        for model in current:
-            info = model.model_fields.get(str(part))
-            if info is not None:
-                nxt.extend(_model_classes(info.annotation))
-        if not nxt:
-            # a dict key or a union tag: keep looking below it with the same candidates
-            for model in current:
-                for info in model.model_fields.values():
-                    origin = typing.get_origin(info.annotation)
-                    if origin is dict:
-                        nxt.extend(_model_classes(typing.get_args(info.annotation)[1]))
-        current = nxt
-        if not current:
-            return []
-    return current
+def describe_toml_error(exc: tomllib.TOMLDecodeError) -> str:
+    """``invalid TOML at line L, column C: <reason>`` from tomllib's error."""
+    msg = str(exc)
+    m = re.search(r"\s*\(at line (\d+), column (\d+)\)\s*$", msg)
+    if m:
+        return f"invalid TOML at line {m.group(1)}, column {m.group(2)}: {msg[: m.start()]}"
+    m = re.search(r"\s*\(at end of document\)\s*$", msg)
+    if m:
+        return f"invalid TOML at the end of the file: {msg[: m.start()]}"
+    return f"invalid TOML: {msg}"
 
 
-def _value(value: Any) -> str:
-    text = repr(value)
-    return text if len(text) <= 60 else text[:57] + "..."
-
-
-_TYPE_WORDS = {
-    "float": "a number", "int": "an integer", "string": "a string", "bool": "true or false",
-    "tuple": "an array", "list": "an array", "dict": "a table", "model": "a table",
-}
-
-
-def _expectation(error: dict[str, Any]) -> str:
-    kind = error["type"]
-    ctx = error.get("ctx") or {}
-    msg: str = error["msg"]
-    if kind == "missing":
-        return "required key is missing"
-    if kind == "literal_error":
-        return f"expected one of {ctx.get('expected', msg)}"
-    if kind in ("greater_than", "greater_than_equal", "less_than", "less_than_equal"):
-        sign = {"greater_than": ">", "greater_than_equal": ">=", "less_than": "<",
-                "less_than_equal": "<="}[kind]
-        bound = next(iter(ctx.values()), "?")
-        return f"expected a number {sign} {bound}"
-    if kind == "value_error":
-        return msg.removeprefix("Value error, ")
-    for prefix, words in _TYPE_WORDS.items():
-        if kind.startswith(prefix) and (kind.endswith("_type") or kind.endswith("_parsing")):
-            return f"expected {words}"
-    if kind.endswith("_type") or kind.endswith("_parsing"):
-        return "expected " + msg.removeprefix("Input should be ").removeprefix("a valid ")
-    return msg[0].lower() + msg[1:] if msg else kind
-
-
-def describe_validation_error(error: ValidationError, source: str, model: type[BaseModel]) -> str:
-    """One line per problem: file, key path, expectation and the value found.
-
-    Alternatives of one union that all failed at the same key are merged into one line
-    ("expected a number or one of 'free', '>=0'").
+def describe_validation_error(exc: ValidationError, source: str, root: type[BaseModel]) -> str:
+    """Every problem of a failed validation, one ``<source>: <key path>: ...`` line each.
 
     Parameters
     ----------
-    error
-        The pydantic error raised while validating ``model``.
+    exc
+        The error raised while validating ``root``.
     source
-        The file name to start each line with.
-    model
-        The root model class, used to list the allowed keys for unknown ones.
+        The file name (or label) each line starts with.
+    root
+        The model class validated; its fields tell the allowed keys and choices.
 
     Returns
     -------
     str
-        A multi-line message (a header line when there are several problems).
+        The lines joined by newlines, in file order.
     """
-    problems: dict[str, dict[str, Any]] = {}
-    for item in error.errors(include_url=False):
-        loc = tuple(p for p in item["loc"] if not _is_union_tag(p))
-        path = format_key_path(loc)
-        entry = problems.setdefault(path, {"expected": [], "value": _MISSING, "fixed": None})
-        if item["type"] == "extra_forbidden":
-            allowed: set[str] = set()
-            for candidate in _models_at(model, loc[:-1]):
-                allowed.update(candidate.model_fields)
-            key = str(loc[-1]) if loc else ""
-            text = "unknown key"
-            if allowed:
-                text += f"; allowed keys here: {', '.join(sorted(allowed))}"
-                close = difflib.get_close_matches(key, sorted(allowed), n=1)
-                if close:
-                    text += f" (did you mean '{close[0]}'?)"
-            entry["fixed"] = text
+    merged: dict[Loc, dict[str, Any]] = {}
+    fixed_lines: list[tuple[Loc, str]] = []
+    for err in exc.errors(include_url=False):
+        loc = tuple(p for p in err["loc"] if not _is_union_tag(p))
+        if err["type"] == "lab_problems":
+            for rel, msg in err["ctx"]["problems"]:
+                fixed_lines.append((loc + tuple(rel), msg))
             continue
-        expectation = _expectation(item)
+        if err["type"] == "missing" and loc and isinstance(loc[-1], int):
+            loc = loc[:-1]  # a fixed-length array was too short: report it once, on the array
+        described = _describe_one(err, loc, root)
+        if described is None:
+            continue
+        expectation, value, hint = described
+        entry = merged.setdefault(loc, {"expected": [], "value": _NO_VALUE, "hint": ""})
         if expectation not in entry["expected"]:
             entry["expected"].append(expectation)
-        value = item.get("input", _MISSING)
-        if item["type"] != "missing" and not isinstance(value, dict) and "got " not in expectation:
+        if value is not _NO_VALUE:
             entry["value"] = value
-    lines = []
-    for path, entry in problems.items():
-        if entry["fixed"] is not None:
-            text = entry["fixed"]
-        else:
-            parts = entry["expected"]
-            text = parts[0] if len(parts) == 1 else parts[0] + " or " + " or ".join(
-                p.removeprefix("expected ") for p in parts[1:])
-            if entry["value"] is not _MISSING:
-                text += f", got {_value(entry['value'])}"
-        lines.append(f"{source}: {path}: {text}")
-    if len(lines) > 1:
-        return f"{source}: {len(lines)} problems:\n" + "\n".join(lines)
-    return lines[0] if lines else f"{source}: invalid"
+        entry["hint"] = entry["hint"] or hint
+    lines: list[str] = []
+    for loc, entry in merged.items():
+        parts = entry["expected"]
+        text = parts[0] + "".join(" or " + p.removeprefix("expected ") for p in parts[1:])
+        if entry["value"] is not _NO_VALUE:
+            text += f", got {show_value(entry['value'])}"
+        text += entry["hint"]
+        lines.append(f"{source}: {format_key_path(loc) or '(top level)'}: {text}")
+    for loc, msg in fixed_lines:
+        line = f"{source}: {format_key_path(loc) or '(top level)'}: {msg}"
+        if line not in lines:
+            lines.append(line)
+    return "\n".join(lines) if lines else f"{source}: {exc}"
 
 
-_MISSING = object()
+_NO_VALUE = object()
+
+_SIMPLE_EXPECTATIONS = {
+    "int_type": "an integer", "int_parsing": "an integer", "int_from_float": "an integer",
+    "float_type": "a number", "float_parsing": "a number", "finite_number": "a finite number",
+    "string_type": "a string", "bool_type": "true or false", "bool_parsing": "true or false",
+    "string_too_short": "a non-empty string", "string_pattern_mismatch": "a name of letters, digits, "
+    "'_', '.' and '-'",
+    "model_type": "a table", "model_attributes_type": "a table", "dict_type": "a table",
+}
+_BOUNDS = {"greater_than": ("gt", "greater than"), "greater_than_equal": ("ge", "at least"),
+           "less_than": ("lt", "less than"), "less_than_equal": ("le", "at most")}
+
+
+def _describe_one(err: Any, loc: Loc, root: type[BaseModel]) -> tuple[str, Any, str] | None:
+    """(expectation, value found or _NO_VALUE, hint) for one pydantic error; None to skip it."""
+    described = _describe_kind(err, loc, root)
+    if described is None:
+        return None
+    expectation, value = described
+    hint = ""
+    if err["type"] == "literal_error":
+        hint = suggest(value, _literal_options(loc, root))
+    return expectation, value, hint
+
+
+def _describe_kind(err: Any, loc: Loc, root: type[BaseModel]) -> tuple[str, Any] | None:
+    kind: str = err["type"]
+    ctx: dict[str, Any] = err.get("ctx") or {}
+    value = err.get("input", _NO_VALUE)
+    if kind == "extra_forbidden":
+        allowed = _allowed_keys(loc[:-1], root)
+        key = str(loc[-1])
+        text = "unknown key"
+        if allowed:
+            text += "; allowed keys here: " + ", ".join(allowed) + suggest(key, allowed)
+        return text, _NO_VALUE
+    if kind == "missing":
+        if isinstance(value, list):  # a fixed-length array was too short
+            return f"expected {_expected_for(loc, root) or 'more items'}", value
+        return _missing(loc, root), _NO_VALUE
+    if kind == "too_short":
+        if isinstance(value, (list, tuple)) and len(value) >= ctx.get("min_length", 0):
+            return None  # items failed validation; those errors are reported on their own
+        return f"expected at least {ctx.get('min_length')} item(s)", value
+    if kind == "too_long":
+        return (f"expected {_expected_for(loc, root) or 'at most %s item(s)' % ctx.get('max_length')}",
+                value)
+    if kind == "literal_error":
+        options = _literal_options(loc, root)
+        if options:
+            return "expected one of " + ", ".join(map(repr, options)), value
+        return f"expected {ctx.get('expected')}", value
+    if kind in _SIMPLE_EXPECTATIONS:
+        return f"expected {_SIMPLE_EXPECTATIONS[kind]}", value
+    if kind in ("tuple_type", "list_type"):
+        return f"expected {_expected_for(loc, root) or 'an array'}", value
+    if kind in _BOUNDS:
+        key, words = _BOUNDS[kind]
+        return f"expected a value {words} {format_number(ctx.get(key))}", value
+    if kind == "value_error":
+        message = str(ctx.get("error", err["msg"]))
+        # a whole table as the value says nothing; a message that says what it got is complete
+        shown = _NO_VALUE if isinstance(value, dict) or "got " in message else value
+        return message, shown
+    return str(err["msg"]), value
 
 
 def _is_union_tag(part: Any) -> bool:
-    # pydantic inserts the union member's name (e.g. 'float', 'tuple[float, float]',
-    # 'LinearAllometry') into locations; users never wrote those.
+    """Pydantic inserts a union member's name into error locations; users never wrote those."""
     if not isinstance(part, str):
         return False
-    return (part[:1].isupper() and part.isidentifier()) or "[" in part or part in (
-        "float", "int", "str", "bool")
+    return ((part[:1].isupper() and part.isidentifier()) or "[" in part
+            or part in ("float", "int", "str", "bool", "none"))
 
 
-__all__ = ["describe_validation_error", "format_key_path"]
+def _missing(loc: Loc, root: type[BaseModel]) -> str:
+    tp = _annotation_at(loc, root)
+    if _is_model(tp):
+        return f"required table [{format_key_path(loc)}] is missing"
+    if (_expected_for(loc, root) or "").startswith("an array of tables"):
+        return f"required array of tables [[{format_key_path(loc)}]] is missing"
+    return "required key is missing"
+
+
+def format_key_path(loc: Loc) -> str:
+    """Render a location as a TOML key path: ``("cameras", 1, "width")`` -> ``cameras[1].width``."""
+    out = ""
+    for part in loc:
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+    return out
+
+
+def _is_model(tp: Any) -> bool:
+    return isinstance(tp, type) and issubclass(tp, BaseModel)
+
+
+def _annotation_at(loc: Loc, root: type[BaseModel]) -> Any:
+    """The type (Annotated, Optional stripped) at a key path, walking the models; None if lost."""
+    current: Any = root
+    for part in loc:
+        origin, args = typing.get_origin(current), typing.get_args(current)
+        if isinstance(part, str) and _is_model(current):
+            field = current.model_fields.get(part)
+            current = field.annotation if field is not None else None
+        elif isinstance(part, str) and origin is dict and args:
+            current = args[1]
+        elif isinstance(part, int) and origin is tuple and args:
+            fixed = not (len(args) == 2 and args[1] is Ellipsis)
+            current = (args[part] if part < len(args) else None) if fixed else args[0]
+        elif isinstance(part, int) and origin is list and args:
+            current = args[0]
+        else:
+            return None
+        current = _unwrap(current)
+    return current
+
+
+def _unwrap(tp: Any) -> Any:
+    """Strip Annotated[...] and Optional[...] (X | None) down to X."""
+    while True:
+        origin, args = typing.get_origin(tp), typing.get_args(tp)
+        if origin is Annotated:
+            tp = args[0]
+        elif origin in (typing.Union, types.UnionType) and len(args) == 2 and type(None) in args:
+            tp = args[0] if args[1] is type(None) else args[1]
+        else:
+            return tp
+
+
+def _allowed_keys(loc: Loc, root: type[BaseModel]) -> list[str]:
+    model = _annotation_at(loc, root)
+    return list(model.model_fields) if _is_model(model) else []
+
+
+def _literal_options(loc: Loc, root: type[BaseModel]) -> list[Any]:
+    tp = _annotation_at(loc, root)
+    if typing.get_origin(tp) is Literal:
+        return list(typing.get_args(tp))
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):  # e.g. float | Literal[...]
+        for arg in typing.get_args(tp):
+            arg = _unwrap(arg)
+            if typing.get_origin(arg) is Literal:
+                return list(typing.get_args(arg))
+    return []
+
+
+def _expected_for(loc: Loc, root: type[BaseModel]) -> str | None:
+    """Describe the array expected at ``loc``: fixed-length numbers, or an array of tables."""
+    tp = _annotation_at(loc, root)
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin is list and args:
+        if _is_model(_unwrap(args[0])):
+            return f"an array of tables (one [[{format_key_path(loc)}]] per entry)"
+        return "an array"
+    if origin is not tuple:
+        return None
+    if len(args) == 2 and args[1] is Ellipsis:
+        if _is_model(_unwrap(args[0])):
+            return f"an array of tables (one [[{format_key_path(loc)}]] per entry)"
+        return "an array"
+    numeric = all(_unwrap(a) in (int, float) for a in args)
+    return f"an array of exactly {len(args)} {'numbers' if numeric else 'values'}"
+
+
+def suggest(value: Any, options: Any) -> str:
+    """`` (did you mean 'x'?)`` for the closest option to ``value``, or an empty string."""
+    if not isinstance(value, str):
+        return ""
+    options = [o for o in options if isinstance(o, str)]
+    lowered = {o.lower(): o for o in options}
+    match = difflib.get_close_matches(value.lower(), list(lowered), n=1, cutoff=0.6)
+    return f" (did you mean {lowered[match[0]]!r}?)" if match else ""
+
+
+def format_number(value: Any) -> str:
+    """A number without a spurious '.0' (100.0 -> '100', 0.5 -> '0.5')."""
+    if isinstance(value, float) and value.is_integer() and abs(value) < 1e15:
+        return str(int(value))
+    return str(value)
+
+
+def show_value(value: Any) -> str:
+    """A short, TOML-flavoured rendering of a found value for an error message."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return repr(value) if len(value) <= 60 else repr(value[:57] + "...")
+    if isinstance(value, (int, float)):
+        return format_number(value)
+    if isinstance(value, dict):
+        return "a table" + (" with keys " + ", ".join(map(str, value)) if value else " (empty)")
+    is_array = isinstance(value, (list, tuple))
+    text = "[" + ", ".join(map(show_value, value)) + "]" if is_array else repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."

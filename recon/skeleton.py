@@ -48,7 +48,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from lab.errors import ConfigError, SkeletonDefinitionError
-from lab.validation import describe_validation_error
+from lab.validation import describe_toml_error, describe_validation_error
 
 log = logging.getLogger(__name__)
 
@@ -419,7 +419,7 @@ class Skeleton:
         try:
             raw = tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:
-            raise SkeletonDefinitionError(f"{source}: invalid TOML: {exc}") from None
+            raise SkeletonDefinitionError(f"{source}: {describe_toml_error(exc)}") from None
         try:
             spec = SkeletonFile.model_validate(raw)
         except ValidationError as exc:

@@ -277,7 +277,7 @@ BAD_DEFINITIONS = [
     ("missing typical length", _edited("typical_mm = { head = 20, back = 50, leg = 25 }",
                                        "typical_mm = { head = 20, back = 50 }"),
      ["lengths.typical_mm", "missing: leg"]),
-    ("negative typical length", _edited("back = 50", "back = -50"), ["lengths.typical_mm.back", "> 0"]),
+    ("negative typical length", _edited("back = 50", "back = -50"), ["lengths.typical_mm.back", "greater than 0"]),
     ("marker on unknown joint", _edited('joint = "rump"', 'joint = "rum"'), ["markers[0].joint", "rum"]),
     ("bad offset component", _edited('offset = [0, ">=0", [-5, 5]]', 'offset = [0, ">0", [-5, 5]]'),
      ["markers[0].offset"]),

@@ -1,0 +1,417 @@
+"""Ground-truth rodent motion for the simulated rig: walking, turning, pausing and rearing.
+
+The generator produces poses in the skeleton's own parameterisation (root = snout
+position, one Rodrigues vector per bone), so the truth is exactly representable by the
+model that later reconstructs it, and every rotation lies inside the joint limits.
+
+How a trajectory is made (all deterministic given the seed):
+
+1. A behaviour sequence is drawn from a Markov chain over ``walk``, ``turn``, ``pause``
+   and ``rear`` bouts with species-typical durations.
+2. Per-frame control signals follow from it and are smoothed (speed, heading rate,
+   rearing amount, head scanning). The body's floor position is integrated along the
+   heading; near the arena walls the heading is steered back towards the centre.
+3. The gait phase advances at the stride frequency (rat 3.1 Hz, mouse 2.2 Hz at the
+   reference speed, the gait-cycle frequencies of Monsees et al. 2022) scaled with speed;
+   legs follow a lateral-sequence walk (LH 0, LF 1/4, RH 1/2, RF 3/4, duty factor 0.6)
+   with protraction/retraction of the proximal bones and flexion of the distal ones in swing.
+4. The neutral posture is the median posture of the published rig's real rat (relative
+   joint angles of the reference's learned poses), left/right symmetrised.
+5. Poses are clipped into the joint limits, pushed through forward kinematics, and
+   translated so the body point sits on the trajectory and the lowest supporting paw
+   touches the floor (z = 0).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from scipy.ndimage import gaussian_filter1d
+from scipy.spatial.transform import Rotation
+
+from recon.kinematics import KinematicTree
+from recon.skeleton import Skeleton
+
+log = logging.getLogger(__name__)
+
+BEHAVIOURS = ("walk", "turn", "pause", "rear")
+PAWS = ("front_L", "front_R", "hind_L", "hind_R")
+#: Lateral-sequence walk: phase offsets of LF, RF, LH, RH (fractions of a stride).
+PHASE_OFFSET = {"hind_L": 0.0, "front_L": 0.25, "hind_R": 0.5, "front_R": 0.75}
+DUTY_FACTOR = 0.6
+#: Stride frequency at the reference speed, Hz (gait cycles in Monsees et al. 2022).
+STRIDE_FREQUENCY_HZ = {"rat": 3.14, "mouse": 2.24}
+
+# Neutral relative joint angles (degrees) of the LEFT side and the axial chain: the median
+# posture of the real rat of the published rig (reference poses, table_1), symmetrised.
+_NEUTRAL_DEG = {
+    "cervical": (0.0, 0.0, 0.0),
+    "thoracic": (-24.0, 0.0, 0.0),
+    "lumbar": (72.0, 0.0, 0.0),
+    "sacrum": (-25.0, 0.0, 0.0),
+    "humerus_L": (78.0, -5.0, 5.0),
+    "radius_L": (80.0, 0.0, -37.0),
+    "metacarpal_L": (-27.0, 2.0, 0.0),
+    "femur_L": (76.0, 13.0, -44.0),
+    "tibia_L": (-75.0, 0.0, 0.0),
+    "metatarsus_L": (110.0, 0.0, 0.0),
+    "toe_L": (0.0, 0.0, 0.0),
+    "tail_1": (3.0, 0.0, 0.0),
+    "tail_2": (-8.0, 0.0, 0.0),
+    "tail_3": (-2.0, 0.0, 0.0),
+    "tail_4": (3.0, 0.0, 0.0),
+    "tail_5": (5.0, 0.0, 0.0),
+}
+_HEAD_ELEVATION_DEG = 11.0  # snout -> skull rises by this much in the neutral posture
+
+
+@dataclass(frozen=True)
+class BehaviourParameters:
+    """Durations (s) and magnitudes of the behaviour bouts for one species."""
+
+    speed_mm_s: tuple[float, float]
+    walk_s: tuple[float, float] = (1.0, 3.0)
+    turn_s: tuple[float, float] = (0.5, 1.5)
+    pause_s: tuple[float, float] = (0.5, 2.0)
+    rear_s: tuple[float, float] = (1.0, 2.5)
+    turn_rate_rad_s: tuple[float, float] = (1.0, 2.5)
+    #: Transition probabilities from each behaviour, in BEHAVIOURS order.
+    transitions: tuple[tuple[float, ...], ...] = (
+        (0.0, 0.45, 0.35, 0.20),  # from walk
+        (0.60, 0.0, 0.25, 0.15),  # from turn
+        (0.50, 0.30, 0.0, 0.20),  # from pause
+        (0.40, 0.20, 0.40, 0.0),  # from rear
+    )
+
+
+def behaviour_parameters(species: str, hind_limb_mm: float) -> BehaviourParameters:
+    """Species-typical behaviour parameters scaled with the hind-limb length (mm)."""
+    stride_mm = 1.4 * hind_limb_mm
+    frequency = STRIDE_FREQUENCY_HZ.get(species, 3.0)
+    reference = stride_mm * frequency
+    return BehaviourParameters(speed_mm_s=(0.6 * reference, 1.1 * reference))
+
+
+@dataclass(frozen=True)
+class SimulatedMotion:
+    """Ground truth of a simulated recording.
+
+    Attributes
+    ----------
+    rate_hz
+        Frame rate, Hz.
+    group_lengths
+        (G,) mm bone length of each length group.
+    marker_offsets
+        (M, 3) mm marker offsets in their bone frames.
+    root_position
+        (T, 3) mm, the root joint (snout) in the arena frame.
+    rotations
+        (T, B, 3) rad, Rodrigues vector per bone (inside the joint limits).
+    joints
+        (T, J, 3) mm joint positions.
+    markers
+        (T, M, 3) mm marker positions.
+    bone_frames
+        (T, B, 3, 3) bone frames (columns: bone x, y, z axes in the arena frame).
+    behaviour
+        (T,) int index into :data:`BEHAVIOURS`.
+    stance
+        (T, 4) bool, paw on the ground, paws in :data:`PAWS` order.
+    stride_frequency_hz
+        Stride frequency at the reference speed.
+    """
+
+    rate_hz: float
+    group_lengths: np.ndarray
+    marker_offsets: np.ndarray
+    root_position: np.ndarray
+    rotations: np.ndarray
+    joints: np.ndarray
+    markers: np.ndarray
+    bone_frames: np.ndarray
+    behaviour: np.ndarray
+    stance: np.ndarray
+    stride_frequency_hz: float
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.root_position.shape[0])
+
+
+def sample_animal(skeleton: Skeleton, species: str, weight_g: float,
+                  rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Draw an individual: bone lengths near the typical ones and marker offsets in their boxes.
+
+    Parameters
+    ----------
+    skeleton
+        The skeleton definition.
+    species, weight_g
+        The animal (the allometry boxes bound the lengths).
+    rng
+        Random generator.
+
+    Returns
+    -------
+    group_lengths : numpy.ndarray
+        (G,) mm: typical lengths times a log-normal factor (s.d. 6 %), inside the boxes.
+    marker_offsets : numpy.ndarray
+        (M, 3) mm: fixed components as defined; free and one-sided components drawn with a
+        scale of 4 mm for a 300 g rat, scaled isometrically with weight.
+    """
+    typical = skeleton.typical_lengths(species, weight_g)
+    bounds = skeleton.length_bounds(species, weight_g)
+    lengths = typical * np.exp(rng.normal(0.0, 0.06, size=typical.shape))
+    lengths = np.clip(lengths, bounds[:, 0] + 1e-6, bounds[:, 1] - 1e-6)
+    scale = 4.0 * (weight_g / 300.0) ** (1.0 / 3.0)
+    box = skeleton.offset_bounds(weight_g)
+    low, high = box[..., 0], box[..., 1]
+    draw = np.abs(rng.normal(0.0, scale, size=low.shape)) + 0.2 * scale
+    with np.errstate(invalid="ignore"):  # inf + -inf in unused branches
+        offsets = np.where(np.isfinite(low) & np.isfinite(high), 0.5 * (low + high), 0.0)
+    offsets = np.where(np.isinf(low) & np.isfinite(high), high - draw, offsets)
+    offsets = np.where(np.isfinite(low) & np.isinf(high), low + draw, offsets)
+    both = np.isinf(low) & np.isinf(high)
+    offsets = np.where(both, rng.normal(0.0, scale, size=low.shape), offsets)
+    # mirrored markers share the left side's offset with x negated (symmetry of painting)
+    mirror = skeleton.mirror_marker
+    for m in range(skeleton.n_markers):
+        if mirror[m] < m:
+            offsets[m] = offsets[mirror[m]] * np.array([-1.0, 1.0, 1.0])
+    return lengths, offsets
+
+
+def _behaviour_sequence(n_frames: int, rate_hz: float, params: BehaviourParameters,
+                        rng: np.random.Generator) -> np.ndarray:
+    durations = (params.walk_s, params.turn_s, params.pause_s, params.rear_s)
+    sequence = np.zeros(n_frames, dtype=np.int64)
+    t, state = 0, 0  # start walking
+    while t < n_frames:
+        low, high = durations[state]
+        length = max(1, int(round(rng.uniform(low, high) * rate_hz)))
+        sequence[t:t + length] = state
+        t += length
+        state = int(rng.choice(len(BEHAVIOURS), p=params.transitions[state]))
+    return sequence
+
+
+def _smooth(signal: np.ndarray, rate_hz: float, seconds: float) -> np.ndarray:
+    return gaussian_filter1d(signal, sigma=max(seconds * rate_hz, 1e-3), mode="nearest")
+
+
+def _limb_profiles(phase: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Protraction (-1 retracted .. +1 protracted), swing lift (0..1) and stance flag."""
+    stance = phase < DUTY_FACTOR
+    in_stance = phase / DUTY_FACTOR
+    in_swing = (phase - DUTY_FACTOR) / (1.0 - DUTY_FACTOR)
+    protraction = np.where(stance, 1.0 - 2.0 * in_stance, -np.cos(np.pi * in_swing))
+    lift = np.where(stance, 0.0, np.sin(np.pi * np.clip(in_swing, 0.0, 1.0)))
+    return protraction, lift, stance
+
+
+def _heading_frame(heading: np.ndarray) -> np.ndarray:
+    """(T, 3, 3) rotation taking body axes (x right, y up, z caudal) to the arena for a heading."""
+    c, s = np.cos(heading), np.sin(heading)
+    zero, one = np.zeros_like(c), np.ones_like(c)
+    right = np.stack([s, -c, zero], -1)
+    up = np.stack([zero, zero, one], -1)
+    caudal = np.stack([-c, -s, zero], -1)
+    return np.stack([right, up, caudal], -1)
+
+
+def simulate_motion(skeleton: Skeleton, *, n_frames: int, rate_hz: float, species: str,
+                    weight_g: float, seed: int, arena_mm: tuple[float, float] = (1050.0, 800.0),
+                    ) -> SimulatedMotion:
+    """Generate ground-truth motion of one simulated animal.
+
+    Parameters
+    ----------
+    skeleton
+        Must have the ACM rodent's bones (``acm-rodent`` or a definition with the same
+        bone names); other markers are fine.
+    n_frames, rate_hz
+        Length and frame rate of the recording.
+    species, weight_g
+        The animal; sets bone lengths, speeds and stride frequency.
+    seed
+        Everything is a deterministic function of the seed.
+    arena_mm
+        (length along x, width along y) of the arena centred on the origin, mm.
+
+    Returns
+    -------
+    SimulatedMotion
+    """
+    if n_frames < 1:
+        raise ValueError("n_frames must be at least 1")
+    missing = [b for b in _NEUTRAL_DEG if b not in skeleton.bone_names]
+    if missing:
+        raise ValueError(f"the motion generator needs the ACM rodent bones; {skeleton.name} lacks "
+                         f"{', '.join(missing)}")
+    rng = np.random.default_rng(seed)
+    lengths, offsets = sample_animal(skeleton, species, weight_g, rng)
+    group = dict(zip(skeleton.length_groups, lengths))
+    hind_limb = group["femur"] + group["tibia"] + group["metatarsus"]
+    params = behaviour_parameters(species, hind_limb)
+    dt = 1.0 / rate_hz
+    T = n_frames
+    behaviour = _behaviour_sequence(T, rate_hz, params, rng)
+
+    # --- control signals per frame ---
+    speed = np.zeros(T)
+    turn_rate = np.zeros(T)
+    rear = np.zeros(T)
+    starts = np.flatnonzero(np.diff(np.concatenate([[-1], behaviour])) != 0)
+    for start, end in zip(starts, np.concatenate([starts[1:], [T]])):
+        kind = BEHAVIOURS[behaviour[start]]
+        if kind == "walk":
+            speed[start:end] = rng.uniform(*params.speed_mm_s)
+            turn_rate[start:end] = rng.normal(0.0, 0.25)
+        elif kind == "turn":
+            speed[start:end] = 0.4 * rng.uniform(*params.speed_mm_s)
+            turn_rate[start:end] = rng.choice([-1.0, 1.0]) * rng.uniform(*params.turn_rate_rad_s)
+        elif kind == "rear":
+            rear[start:end] = rng.uniform(0.7, 1.0)
+    speed = np.clip(_smooth(speed, rate_hz, 0.15), 0.0, None)
+    turn_rate = _smooth(turn_rate, rate_hz, 0.15)
+    rear = np.clip(_smooth(rear, rate_hz, 0.2), 0.0, 1.0)
+    t = np.arange(T) * dt
+    scan_amp = np.where(behaviour == BEHAVIOURS.index("pause"), 1.0, 0.35)
+    scan_amp = _smooth(scan_amp, rate_hz, 0.2)
+    scan_yaw = scan_amp * sum(a * np.sin(2 * np.pi * f * t + p) for a, f, p in
+                              zip(np.radians([14.0, 6.0]), [0.7, 1.9], rng.uniform(0, 2 * np.pi, 2)))
+    scan_pitch = scan_amp * sum(a * np.sin(2 * np.pi * f * t + p) for a, f, p in
+                                zip(np.radians([8.0, 4.0]), [0.5, 2.3], rng.uniform(0, 2 * np.pi, 2)))
+
+    # --- trajectory of the body point on the floor, with wall avoidance ---
+    half = np.array(arena_mm) / 2.0
+    body_mm = float(sum(group[g] for g in ("head", "cervical", "thoracic", "lumbar", "sacrum")))
+    margin = min(1.2 * body_mm, 0.4 * min(arena_mm))
+    position = np.zeros((T, 2))
+    heading = np.zeros(T)
+    p = rng.uniform(-0.3, 0.3, size=2) * half
+    h = rng.uniform(-np.pi, np.pi)
+    for i in range(T):
+        ahead = p + 0.5 * margin * np.array([np.cos(h), np.sin(h)])
+        outside = np.maximum(np.abs(ahead) - (half - margin), 0.0)
+        steer = 0.0
+        if np.any(outside > 0):
+            to_centre = math.atan2(-p[1], -p[0])
+            diff = (to_centre - h + np.pi) % (2 * np.pi) - np.pi
+            steer = 3.0 * np.sign(diff) * min(1.0, float(outside.max()) / margin + 0.3)
+        h = h + (turn_rate[i] + steer) * dt
+        p = p + speed[i] * dt * np.array([np.cos(h), np.sin(h)])
+        p = np.clip(p, -half + 0.7 * margin, half - 0.7 * margin)
+        position[i], heading[i] = p, h
+
+    # --- gait ---
+    reference_speed = float(np.mean(params.speed_mm_s))
+    frequency = STRIDE_FREQUENCY_HZ.get(species, 3.0)
+    relative = np.clip(speed / reference_speed, 0.0, 1.3)
+    stride_hz = frequency * (0.6 + 0.4 * relative) * (relative > 0.05)
+    gait_phase = np.cumsum(stride_hz) * dt
+    amplitude = np.clip(relative, 0.0, 1.2) * (1.0 - rear)
+    # protraction amplitude (rad) that carries the paw back by the stride's stance length
+    stride_length = np.where(stride_hz > 0, speed / np.maximum(stride_hz, 1e-9), 0.0)
+    front_limb = group["humerus"] + group["radius"]
+    # the flexed limb's girdle-to-paw lever is about 0.74 of the summed bone lengths (measured
+    # on this generator: it makes the paw's forward slip in stance < 2 % of the body speed)
+    lever = {"front": 0.74 * front_limb, "hind": 0.74 * hind_limb}
+    swing_angle = {k: np.clip(DUTY_FACTOR * stride_length / (2.0 * v), 0.0, 0.7) for k, v in lever.items()}
+    swing_angle = {k: np.degrees(v) * (1.0 - rear) for k, v in swing_angle.items()}
+
+    # --- relative joint angles (deg) ---
+    B = skeleton.n_bones
+    rotations = np.zeros((T, B, 3))
+    mirror = np.array([1.0, -1.0, -1.0])
+    for name, angles in _NEUTRAL_DEG.items():
+        b = skeleton.bone_index(name)
+        rotations[:, b] = np.radians(angles)
+        if name.endswith("_L"):
+            rotations[:, skeleton.bone_index(name[:-2] + "_R")] = np.radians(angles) * mirror
+    bend = np.clip(0.25 * turn_rate, -0.6, 0.6)  # rad of head yaw into the turn
+    head_yaw = bend + scan_yaw
+    # the neck absorbs the head's scanning; neck, back and loins share the bend, so the
+    # lumbar segment keeps the trajectory's heading
+    rotations[:, skeleton.bone_index("cervical"), 1] -= 0.45 * bend + scan_yaw
+    rotations[:, skeleton.bone_index("thoracic"), 1] -= 0.30 * bend
+    rotations[:, skeleton.bone_index("lumbar"), 1] -= 0.25 * bend
+    for i, share in enumerate((0.25, 0.2, 0.15, 0.1, 0.1)):
+        rotations[:, skeleton.bone_index(f"tail_{i + 1}"), 1] -= 1.5 * share * bend
+    # rearing: straighten the back, tuck the front limbs, keep the tail on the floor
+    rotations[:, skeleton.bone_index("thoracic"), 0] += np.radians(20.0) * rear
+    rotations[:, skeleton.bone_index("lumbar"), 0] -= np.radians(45.0) * rear
+    rotations[:, skeleton.bone_index("tail_1"), 0] -= np.radians(60.0) * rear
+    rotations[:, skeleton.bone_index("tail_2"), 0] -= np.radians(15.0) * rear
+    stance = np.zeros((T, 4), dtype=bool)
+    for k, paw in enumerate(PAWS):
+        phase = (gait_phase + PHASE_OFFSET[paw]) % 1.0
+        protraction, lift, on_ground = _limb_profiles(phase)
+        stance[:, k] = on_ground | (amplitude < 0.05)
+        side = paw[-1]
+        sign = mirror if side == "R" else np.ones(3)
+        a = amplitude
+        zero = np.zeros(T)
+        if paw.startswith("front"):
+            deltas = {"humerus": (swing_angle["front"] * protraction + 15.0 * rear, zero),
+                      "radius": (35.0 * a * lift + 30.0 * rear, zero),
+                      "metacarpal": (-25.0 * a * lift, zero)}
+        else:
+            deltas = {"femur": (swing_angle["hind"] * protraction, zero),
+                      "tibia": (-30.0 * a * lift, zero),
+                      "metatarsus": (20.0 * a * lift, zero),
+                      "toe": (zero, 10.0 * a * lift)}
+        for bone, (dx, dz) in deltas.items():
+            b = skeleton.bone_index(f"{bone}_{side}")
+            rotations[:, b] += np.radians(np.stack([dx, zero, dz], -1)) * sign
+
+    # global rotation: heading, head yaw, head pitch (scan), body pitch when rearing
+    pitch = np.radians(-_HEAD_ELEVATION_DEG) + scan_pitch + np.radians(70.0) * rear
+    global_rotation = (Rotation.from_matrix(_heading_frame(heading))
+                       * Rotation.from_rotvec(np.stack([np.zeros(T), head_yaw, np.zeros(T)], -1))
+                       * Rotation.from_rotvec(np.stack([pitch, np.zeros(T), np.zeros(T)], -1)))
+    rotations[:, skeleton.bone_index("head")] = global_rotation.as_rotvec()
+
+    # every rotation inside its limits (1 degree margin), fixed components exactly 0
+    free = skeleton.free[None]
+    low = np.where(np.isfinite(skeleton.limits[..., 0]), skeleton.limits[..., 0] + np.radians(1.0), -np.inf)
+    high = np.where(np.isfinite(skeleton.limits[..., 1]), skeleton.limits[..., 1] - np.radians(1.0), np.inf)
+    clipped = np.clip(rotations, low[None], high[None])
+    n_clipped = int(np.sum(np.abs(clipped - rotations) > 1e-9))
+    if n_clipped:
+        log.debug("motion: %d rotation components clipped into the joint limits", n_clipped)
+    rotations = np.where(free, clipped, 0.0)
+
+    # --- forward kinematics at the origin, then place on the trajectory and the floor ---
+    tree = KinematicTree(skeleton)
+    body_joint = skeleton.joint_index("spine_002")
+    paw_joints = [skeleton.joint_index(j) for j in ("finger_002_L", "finger_002_R", "toe_002_L", "toe_002_R")]
+    root = np.zeros((T, 3))
+    joints = np.zeros((T, skeleton.n_joints, 3))
+    markers = np.zeros((T, skeleton.n_markers, 3))
+    frames = np.zeros((T, B, 3, 3))
+    bone_lengths = tree.bone_lengths(torch.as_tensor(lengths, dtype=torch.float64))
+    offsets_t = torch.as_tensor(offsets, dtype=torch.float64)
+    for start in range(0, T, 20000):
+        stop = min(T, start + 20000)
+        rot = torch.as_tensor(rotations[start:stop], dtype=torch.float64)
+        geo = tree.forward(torch.zeros(stop - start, 3, dtype=torch.float64), rot, bone_lengths)
+        j = geo.joints.numpy()
+        paw_z = j[:, paw_joints, 2]
+        supporting = np.where(stance[start:stop], paw_z, np.inf)
+        floor = np.min(supporting, axis=1)
+        floor = np.where(np.isfinite(floor), floor, paw_z.min(axis=1))
+        shift = np.concatenate([position[start:stop] - j[:, body_joint, :2], -floor[:, None]], axis=1)
+        root[start:stop] = shift
+        joints[start:stop] = j + shift[:, None, :]
+        markers[start:stop] = tree.markers(geo, offsets_t).numpy() + shift[:, None, :]
+        frames[start:stop] = geo.bone_frames.numpy()
+    return SimulatedMotion(rate_hz=rate_hz, group_lengths=lengths, marker_offsets=offsets,
+                           root_position=root, rotations=rotations, joints=joints, markers=markers,
+                           bone_frames=frames, behaviour=behaviour, stance=stance,
+                           stride_frequency_hz=frequency)
