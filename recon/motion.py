@@ -78,7 +78,7 @@ class BehaviourParameters:
     turn_s: tuple[float, float] = (0.5, 1.5)
     pause_s: tuple[float, float] = (0.5, 2.0)
     rear_s: tuple[float, float] = (1.0, 2.5)
-    turn_rate_rad_s: tuple[float, float] = (1.0, 2.5)
+    turn_rate_rad_s: tuple[float, float] = (1.5, 3.5)
     #: Transition probabilities from each behaviour, in BEHAVIOURS order.
     transitions: tuple[tuple[float, ...], ...] = (
         (0.0, 0.45, 0.35, 0.20),  # from walk
@@ -264,21 +264,17 @@ def simulate_motion(skeleton: Skeleton, *, n_frames: int, rate_hz: float, specie
 
     # --- control signals per frame ---
     speed = np.zeros(T)
-    turn_rate = np.zeros(T)
     rear = np.zeros(T)
     starts = np.flatnonzero(np.diff(np.concatenate([[-1], behaviour])) != 0)
     for start, end in zip(starts, np.concatenate([starts[1:], [T]])):
         kind = BEHAVIOURS[behaviour[start]]
         if kind == "walk":
             speed[start:end] = rng.uniform(*params.speed_mm_s)
-            turn_rate[start:end] = rng.normal(0.0, 0.25)
         elif kind == "turn":
             speed[start:end] = 0.4 * rng.uniform(*params.speed_mm_s)
-            turn_rate[start:end] = rng.choice([-1.0, 1.0]) * rng.uniform(*params.turn_rate_rad_s)
         elif kind == "rear":
             rear[start:end] = rng.uniform(0.7, 1.0)
     speed = np.clip(_smooth(speed, rate_hz, 0.15), 0.0, None)
-    turn_rate = _smooth(turn_rate, rate_hz, 0.15)
     rear = np.clip(_smooth(rear, rate_hz, 0.2), 0.0, 1.0)
     t = np.arange(T) * dt
     scan_amp = np.where(behaviour == BEHAVIOURS.index("pause"), 1.0, 0.35)
@@ -288,26 +284,56 @@ def simulate_motion(skeleton: Skeleton, *, n_frames: int, rate_hz: float, specie
     scan_pitch = scan_amp * sum(a * np.sin(2 * np.pi * f * t + p) for a, f, p in
                                 zip(np.radians([8.0, 4.0]), [0.5, 2.3], rng.uniform(0, 2 * np.pi, 2)))
 
-    # --- trajectory of the body point on the floor, with wall avoidance ---
+    # --- trajectory of the body point: a heading controller towards waypoints in a safe area ---
     half = np.array(arena_mm) / 2.0
     body_mm = float(sum(group[g] for g in ("head", "cervical", "thoracic", "lumbar", "sacrum")))
-    margin = min(1.2 * body_mm, 0.4 * min(arena_mm))
+    # the body point (spine_002) trails the snout by ~0.75 body lengths: keep the snout inside
+    safe = np.maximum(half - 0.8 * body_mm, 0.05 * half)
     position = np.zeros((T, 2))
     heading = np.zeros(T)
-    p = rng.uniform(-0.3, 0.3, size=2) * half
+    turn_rate = np.zeros(T)
+    achieved = np.zeros(T)
+    p = rng.uniform(-0.5, 0.5, size=2) * safe
     h = rng.uniform(-np.pi, np.pi)
+    target = rng.uniform(-1.0, 1.0, size=2) * safe
+    bout_start = set(starts.tolist())
+    turn_limit = {"walk": 0.6, "turn": float(rng.uniform(*params.turn_rate_rad_s))}
+
+    def wrap(angle: float) -> float:
+        return (angle + np.pi) % (2 * np.pi) - np.pi
+
     for i in range(T):
-        ahead = p + 0.5 * margin * np.array([np.cos(h), np.sin(h)])
-        outside = np.maximum(np.abs(ahead) - (half - margin), 0.0)
-        steer = 0.0
-        if np.any(outside > 0):
-            to_centre = math.atan2(-p[1], -p[0])
-            diff = (to_centre - h + np.pi) % (2 * np.pi) - np.pi
-            steer = 3.0 * np.sign(diff) * min(1.0, float(outside.max()) / margin + 0.3)
-        h = h + (turn_rate[i] + steer) * dt
-        p = p + speed[i] * dt * np.array([np.cos(h), np.sin(h)])
-        p = np.clip(p, -half + 0.7 * margin, half - 0.7 * margin)
-        position[i], heading[i] = p, h
+        kind = BEHAVIOURS[behaviour[i]]
+        reached = np.hypot(*(target - p)) < 0.2 * body_mm
+        if kind == "turn" and i in bout_start:
+            # a sharp turn: a new waypoint well off the current heading
+            for _ in range(20):
+                target = rng.uniform(-1.0, 1.0, size=2) * safe
+                if abs(wrap(math.atan2(*(target - p)[::-1]) - h)) > np.pi / 2:
+                    break
+            turn_limit["turn"] = float(rng.uniform(*params.turn_rate_rad_s))
+        elif reached:
+            target = rng.uniform(-1.0, 1.0, size=2) * safe
+        direction = np.array([np.cos(h), np.sin(h)])
+        # room left along the heading before the edge of the safe area
+        with np.errstate(divide="ignore", invalid="ignore"):
+            room = float(np.min(np.where(direction > 0, (safe - p) / direction,
+                                         np.where(direction < 0, (-safe - p) / direction, np.inf))))
+        crowding = float(np.clip(1.0 - room / (0.4 * body_mm), 0.0, 1.0))
+        omega = 0.0
+        if kind in turn_limit:
+            # turn harder when heading into an edge, as a rat turning away from a wall
+            limit = max(turn_limit[kind], 2.5 * crowding)
+            omega = float(np.clip(1.5 * wrap(math.atan2(*(target - p)[::-1]) - h), -limit, limit))
+        h += omega * dt
+        direction = np.array([np.cos(h), np.sin(h)])
+        step = speed[i] * (1.0 - crowding)
+        new_p = np.clip(p + step * dt * direction, -safe, safe)
+        achieved[i] = np.hypot(*(new_p - p)) / dt
+        p = new_p
+        position[i], heading[i], turn_rate[i] = p, h, omega
+    turn_rate = _smooth(turn_rate, rate_hz, 0.1)
+    speed = achieved  # the gait follows the speed actually walked
 
     # --- gait ---
     reference_speed = float(np.mean(params.speed_mm_s))
@@ -415,3 +441,50 @@ def simulate_motion(skeleton: Skeleton, *, n_frames: int, rate_hz: float, specie
                            root_position=root, rotations=rotations, joints=joints, markers=markers,
                            bone_frames=frames, behaviour=behaviour, stance=stance,
                            stride_frequency_hz=frequency)
+
+
+def marker_normals(skeleton: Skeleton, motion: SimulatedMotion) -> np.ndarray:
+    """Outward surface normals of the markers, for the simulator's visibility model.
+
+    A marker offset from its joint by more than 1 mm faces along its offset; otherwise a
+    lateral marker faces sideways (left markers to the animal's left) and a central marker
+    dorsally, all in its bone frame.
+
+    Returns
+    -------
+    numpy.ndarray
+        (T, M, 3) unit vectors in the arena frame.
+    """
+    tree = KinematicTree(skeleton)
+    rest = tree.forward(torch.zeros(3, dtype=torch.float64),
+                        torch.zeros(skeleton.n_bones, 3, dtype=torch.float64),
+                        tree.bone_lengths(torch.as_tensor(motion.group_lengths, dtype=torch.float64)))
+    rest_x = rest.joints.numpy()[skeleton.marker_joint, 0]
+    offsets = motion.marker_offsets
+    norm = np.linalg.norm(offsets, axis=1)
+    lateral = np.where(rest_x < -1e-6, -1.0, np.where(rest_x > 1e-6, 1.0, 0.0))
+    default = np.where(lateral[:, None] != 0, lateral[:, None] * np.array([1.0, 0.0, 0.0]),
+                       np.array([0.0, 1.0, 0.0]))
+    local = np.where(norm[:, None] > 1.0, offsets / np.maximum(norm, 1e-12)[:, None], default)
+    eye = np.broadcast_to(np.eye(3), (motion.n_frames, 1, 3, 3))
+    frames = np.concatenate([eye, motion.bone_frames], axis=1)[:, skeleton.marker_bone + 1]
+    return np.einsum("tmij,mj->tmi", frames, local)
+
+
+def facing_cosine(skeleton: Skeleton, motion: SimulatedMotion, camera_centres_mm: np.ndarray) -> np.ndarray:
+    """Cosine between each marker's outward normal and the direction to each camera.
+
+    Parameters
+    ----------
+    camera_centres_mm
+        (C, 3) camera centres in the arena frame, mm.
+
+    Returns
+    -------
+    numpy.ndarray
+        (T, C, M) in [-1, 1]; 1 when the marker faces the camera squarely.
+    """
+    normals = marker_normals(skeleton, motion)
+    to_camera = camera_centres_mm[None, :, None, :] - motion.markers[:, None, :, :]
+    to_camera /= np.linalg.norm(to_camera, axis=-1, keepdims=True)
+    return np.einsum("tmi,tcmi->tcm", normals, to_camera)
