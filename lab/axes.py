@@ -25,12 +25,13 @@ XYZ = "xyz"
 ROW = "row"
 COL = "col"
 COEFFICIENT = "coefficient"
+PAW = "paw"
 
 #: Every axis name a session may use.
 AXES: frozenset[str] = frozenset(
     {
         FRAME, CAMERA, MARKER, JOINT, BONE, LENGTH_GROUP, STATE, STATE2, ITERATION,
-        SAMPLE, TRIGGER, CLOCK_PAIR, RECORD, XY, XYZ, ROW, COL, COEFFICIENT,
+        SAMPLE, TRIGGER, CLOCK_PAIR, RECORD, XY, XYZ, ROW, COL, COEFFICIENT, PAW,
     }
 )
 

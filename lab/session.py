@@ -187,7 +187,7 @@ class Session:
         except BaseException:
             tmp.unlink(missing_ok=True)
             raise
-        log.info("created session %s (id %s)", path, session_id)
+        log.debug("created session %s (id %s)", path, session_id)
         return cls.open(path, "r+")
 
     @classmethod

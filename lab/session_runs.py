@@ -261,7 +261,7 @@ class Run:
         self._finish("committed")
         self._session._touch()
         self._session.flush()
-        log.info("committed run %s in %s", self.path, self._session.path)
+        log.debug("committed run %s in %s", self.path, self._session.path)
 
     def abort(self) -> None:
         """Delete the temporary group and any group created for it; the session is unchanged."""

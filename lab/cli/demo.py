@@ -1,6 +1,43 @@
-"""Placeholder while the foundation is assembled; replaced before this issue is resolved."""
+"""``lab demo``: the whole pipeline on the built-in simulated rig, no hardware needed."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from lab.cli import console as consoles
+from lab.cli.summaries import print_consistency, print_simulation
 
 
-def demo() -> None:
-    """Not yet available."""
-    raise NotImplementedError
+def demo(
+    out: Annotated[Path, typer.Option("--out", "-o", help="Folder for the demo's session file.")] = Path(
+        "demo-output"),
+    rig: Annotated[Path, typer.Option("--rig", help="A simulated rig file.")] = Path("rigs/sim-4cam.toml"),
+    frames: Annotated[int, typer.Option("--frames", "-n", min=1, help="Number of frames.")] = 1000,
+    seed: Annotated[int, typer.Option("--seed", help="Random seed.")] = 0,
+) -> None:
+    """Run kinelab end to end on the simulated rig and summarise what it produced.
+
+    Today: simulate a recording (cameras, triggers, detections, labels, ground truth) into
+    OUT/session.h5 and check its parts against each other. Later stages (calibration,
+    skeleton learning, reconstruction) join as they are built.
+    """
+    from lab.rig import load_rig
+    from lab.session import Session
+    from lab.workflows.simulation import SimulationSettings, check_simulated_session, simulate_session
+
+    out.mkdir(parents=True, exist_ok=True)
+    session_path = out / "session.h5"
+    console = consoles.stdout()
+    rig_file = load_rig(rig)
+    console.print(f"kinelab demo on rig '{rig_file.name}' ({rig})", markup=False, highlight=False)
+    summary = simulate_session(rig_file, session_path, SimulationSettings(frames=frames, seed=seed),
+                               overwrite=True)
+    print_simulation(console, summary)
+    print_consistency(console, check_simulated_session(session_path))
+    with Session.open(session_path) as session:
+        steps = [record["command"] for record in session.provenance()]
+    console.print(f"  provenance {', '.join(steps)}; inspect it with: lab inspect {session_path}",
+                  markup=False, highlight=False)

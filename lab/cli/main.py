@@ -91,7 +91,8 @@ def run(argv: list[str] | None = None) -> int:
             err.print(f"error: {exc.message}", markup=False, highlight=False)
         return exc.exit_code
     except LabError as exc:
-        err.print(f"error: {exc.message}", style="bold red", highlight=False, markup=False)
+        err.print(f"error: {exc.message}", style="bold red", highlight=False, markup=False,
+                  soft_wrap=True)
         return exc.exit_code
     except KeyboardInterrupt:
         err.print("interrupted", style="yellow")

@@ -1,0 +1,164 @@
+"""The simulated twins of the trigger master (Teensy) and the cameras.
+
+They reproduce what the real devices deliver, with the imperfections the recorder must
+handle: a camera clock that drifts against the Teensy's master clock and jitters, 16-bit
+frame ids that wrap, optionally dropped frames, and a host clock that drifts too.
+Deterministic given the seed.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from acq.camera import CameraSettings, Frame, frame_ids
+
+NS_PER_S = 1_000_000_000
+
+
+@dataclass(frozen=True)
+class SimClock:
+    """A clock that runs ``drift_ppm`` fast against the master and jitters.
+
+    Attributes
+    ----------
+    offset_ns
+        Reading of this clock when the master reads 0.
+    drift_ppm
+        Rate error, parts per million (positive runs fast).
+    jitter_ns
+        Standard deviation of each reading's noise.
+    """
+
+    offset_ns: int = 0
+    drift_ppm: float = 0.0
+    jitter_ns: float = 0.0
+
+    def read(self, master_ns: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
+        """This clock's readings (int64 ns) at master times ``master_ns`` (int64 ns)."""
+        master_ns = np.asarray(master_ns, dtype=np.int64)
+        reading = self.offset_ns + master_ns + np.round(master_ns * (self.drift_ppm * 1e-6)).astype(np.int64)
+        if self.jitter_ns > 0 and rng is not None:
+            reading = reading + np.round(rng.normal(0.0, self.jitter_ns, size=master_ns.shape)).astype(np.int64)
+        return reading
+
+
+@dataclass(frozen=True)
+class SimTrigger:
+    """The Teensy twin: triggers at a fixed rate on its own (master) clock.
+
+    Attributes
+    ----------
+    rate_hz
+        Trigger rate.
+    pulse_width_us
+        Pulse width (recorded for completeness; the twin has no electrical output).
+    start_ns
+        Master time of the first trigger.
+    """
+
+    rate_hz: float
+    pulse_width_us: float = 1000.0
+    start_ns: int = 0
+
+    def trigger_times(self, n_triggers: int) -> np.ndarray:
+        """(N,) int64 master-clock times of the first ``n_triggers`` rising edges, ns.
+
+        The Teensy schedules triggers with an integer-microsecond interval timer, so the
+        period is rounded to whole microseconds, as on the board.
+        """
+        period_us = round(1e6 / self.rate_hz)
+        return self.start_ns + np.arange(n_triggers, dtype=np.int64) * period_us * 1000
+
+    def clock_map(self, trigger_ns: np.ndarray, host: SimClock, every_s: float = 1.0) -> np.ndarray:
+        """(S, 2) int64 pairs (teensy_ns, host_ns) sampled once per ``every_s``, as PINGs would."""
+        if len(trigger_ns) == 0:
+            return np.zeros((0, 2), dtype=np.int64)
+        span = int(trigger_ns[-1] - trigger_ns[0])
+        teensy = trigger_ns[0] + np.arange(0, span + 1, int(every_s * NS_PER_S), dtype=np.int64)
+        return np.stack([teensy, host.read(teensy)], axis=1)
+
+
+@dataclass
+class SimCamera:
+    """A simulated triggered camera implementing :class:`acq.camera.Camera`.
+
+    It answers each trigger with a frame whose id continues the 16-bit counter and whose
+    timestamp is the trigger time read on the camera's own clock; ``drop_probability``
+    makes it lose frames (the counter still advances, so the gap is detectable, as on a
+    real camera whose buffer was not retrieved).
+    """
+
+    name: str
+    clock: SimClock = field(default_factory=SimClock)
+    first_frame_id: int = 1
+    drop_probability: float = 0.0
+    seed: int = 0
+    settings: CameraSettings | None = None
+    _pending: list[tuple[int, int]] = field(default_factory=list, repr=False)
+    _fed: int = field(default=0, repr=False)
+    _open: bool = field(default=False, repr=False)
+    _running: bool = field(default=False, repr=False)
+
+    # --- protocol ---------------------------------------------------------------------
+    def open(self) -> None:
+        self._open = True
+
+    def configure(self, settings: CameraSettings) -> None:
+        if not self._open:
+            raise RuntimeError(f"camera {self.name}: configure() before open()")
+        self.settings = settings
+
+    def start(self) -> None:
+        if not self._open:
+            raise RuntimeError(f"camera {self.name}: start() before open()")
+        self._running = True
+
+    def feed_triggers(self, trigger_ns: np.ndarray) -> None:
+        """Deliver trigger pulses (master-clock times, ns): the twin's trigger input line."""
+        if not self._running:
+            return  # a stopped camera ignores its trigger line
+        record = self.acquire(np.asarray(trigger_ns, dtype=np.int64), start_index=self._fed)
+        self._fed += len(trigger_ns)
+        self._pending.extend(zip(record["frame_id"].tolist(), record["timestamp_ns"].tolist()))
+
+    def grab(self, timeout_s: float = 0.0) -> Frame | None:
+        if not self._pending:
+            return None
+        frame_id, stamp = self._pending.pop(0)
+        return Frame(frame_id, stamp, time.monotonic_ns())
+
+    def stop(self) -> None:
+        self._running = False
+
+    def close(self) -> None:
+        self._running = False
+        self._open = False
+
+    # --- batch simulation -------------------------------------------------------------
+    def acquire(self, trigger_ns: np.ndarray, start_index: int = 0) -> dict[str, np.ndarray]:
+        """Frames for a block of triggers at once (what a whole recording would deliver).
+
+        Parameters
+        ----------
+        trigger_ns
+            (N,) int64 master-clock trigger times.
+        start_index
+            Index of the first of these triggers in the recording (so ids and random draws
+            continue across blocks).
+
+        Returns
+        -------
+        dict
+            ``frame_id`` (K,), ``timestamp_ns`` (K,) camera clock, ``trigger_index`` (K,) the
+            index of the trigger that exposed each delivered frame (K <= N when frames drop).
+        """
+        n = len(trigger_ns)
+        rng = np.random.default_rng([self.seed, start_index, n])
+        index = start_index + np.arange(n, dtype=np.int64)
+        ids = frame_ids(self.first_frame_id + start_index, n)
+        stamps = self.clock.read(trigger_ns, rng)
+        kept = rng.random(n) >= self.drop_probability
+        return {"frame_id": ids[kept], "timestamp_ns": stamps[kept], "trigger_index": index[kept]}

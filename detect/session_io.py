@@ -1,0 +1,76 @@
+"""Thin readers and writers between 2D observations and the session file.
+
+``/labels/<run>``: ``frame`` (frame,), ``uv`` (frame, camera, marker, xy) px with NaN where
+unlabelled, ``camera_names``, ``marker_names``.
+``/detection/<run>``: the same plus ``confidence`` (frame, camera, marker); attrs ``model``
+and ``model_sha256``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from lab.errors import MissingDataError
+from lab.session import Session
+from detect.observations import MarkerDetections, MarkerLabels
+
+_PX_ATTRS = {"origin": "centre of the top-left pixel (OpenCV)"}
+
+
+def _names(run, labels) -> None:
+    run.write_array("camera_names", np.array(labels.camera_names), dims=("camera",), units="1")
+    run.write_array("marker_names", np.array(labels.marker_names), dims=("marker",), units="1")
+
+
+def write_labels(session: Session, name: str, labels: MarkerLabels, *, source: str,
+                 overwrite: bool = False) -> str:
+    """Store manual labels as the run ``/labels/<name>``; returns the run path."""
+    with session.new_run("labels", name, overwrite=overwrite) as run:
+        run.write_array("frame", labels.frames, dims=("frame",), units="1")
+        run.write_array("uv", labels.uv, dims=("frame", "camera", "marker", "xy"), units="px",
+                        attrs=_PX_ATTRS)
+        _names(run, labels)
+        run.write_attrs("", {"source": source})
+    return run.path
+
+
+def write_detections(session: Session, name: str, detections: MarkerDetections, *,
+                     model_sha256: str = "", overwrite: bool = False) -> str:
+    """Store detector output as the run ``/detection/<name>``; returns the run path."""
+    with session.new_run("detection", name, overwrite=overwrite) as run:
+        run.write_array("frame", detections.frames, dims=("frame",), units="1")
+        run.write_array("uv", detections.uv, dims=("frame", "camera", "marker", "xy"), units="px",
+                        attrs=_PX_ATTRS)
+        run.write_array("confidence", detections.confidence, dims=("frame", "camera", "marker"),
+                        units="1")
+        _names(run, detections)
+        run.write_attrs("", {"model": detections.model, "model_sha256": model_sha256})
+    return run.path
+
+
+def _run(session: Session, kind: str, name: str | None) -> str:
+    name = name or session.latest_run(kind)
+    base = f"/{kind}/{name}"
+    if not session.has(base):
+        raise MissingDataError(f"{session.path}: no {kind} run '{name}'; runs: "
+                               f"{', '.join(session.runs(kind)) or 'none'}")
+    return base
+
+
+def read_labels(session: Session, name: str | None = None) -> MarkerLabels:
+    """The labels of ``/labels/<name>`` (the latest run when ``name`` is None)."""
+    base = _run(session, "labels", name)
+    return MarkerLabels.create(
+        session.read_array(f"{base}/frame").data, session.read_array(f"{base}/uv").data,
+        session.read_array(f"{base}/camera_names").data, session.read_array(f"{base}/marker_names").data,
+        source=f"{session.path}:{base}")
+
+
+def read_detections(session: Session, name: str | None = None) -> MarkerDetections:
+    """The detections of ``/detection/<name>`` (the latest run when ``name`` is None)."""
+    base = _run(session, "detection", name)
+    return MarkerDetections.create(
+        session.read_array(f"{base}/frame").data, session.read_array(f"{base}/uv").data,
+        session.read_array(f"{base}/confidence").data, session.read_array(f"{base}/camera_names").data,
+        session.read_array(f"{base}/marker_names").data, str(session.read_attrs(base).get("model", "")),
+        source=f"{session.path}:{base}")

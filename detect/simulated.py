@@ -1,0 +1,187 @@
+"""The simulated twin of the 2D detector and of a human labeller.
+
+Given the exact projections of the markers and how squarely each marker faces each
+camera, it produces what a trained heatmap detector produces on real video: small pixel
+noise with heavier tails, high confidence on visible markers, low-confidence guesses on
+occluded ones, random dropouts, and a few CONFIDENT outliers (left/right swaps with the
+marker's mirror partner and far-off false positives) - the errors that break naive
+triangulation. Labels are the visible markers with sub-pixel noise and a few omissions.
+Everything is a deterministic function of the random generator passed in.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class DetectorNoise:
+    """Parameters of the simulated detector (pixels and probabilities).
+
+    Attributes
+    ----------
+    sigma_px
+        Standard deviation of the pixel noise of a good detection.
+    heavy_tail_fraction, heavy_tail_sigma_px
+        Fraction of detections with a larger noise, and its standard deviation.
+    facing_threshold, facing_softness
+        A marker is visible with probability ``sigmoid((cos - threshold) / softness)``,
+        where ``cos`` is the cosine between the marker's outward normal and the direction
+        to the camera.
+    dropout
+        Probability that a visible marker is missed anyway (motion blur, bad lighting).
+    outlier_rate
+        Probability that a visible observation is a confident outlier.
+    swap_fraction
+        Fraction of outliers that are left/right swaps (the rest are far-off detections).
+    occluded_sigma_px
+        Spread of the detector's guess for an occluded marker.
+    """
+
+    sigma_px: float = 1.5
+    heavy_tail_fraction: float = 0.1
+    heavy_tail_sigma_px: float = 5.0
+    facing_threshold: float = -0.15
+    facing_softness: float = 0.12
+    dropout: float = 0.03
+    outlier_rate: float = 0.004
+    swap_fraction: float = 0.5
+    occluded_sigma_px: float = 25.0
+
+
+@dataclass(frozen=True)
+class SimulatedObservations:
+    """Simulated detections and the truth about each observation.
+
+    Attributes
+    ----------
+    uv
+        (T, C, M, 2) px, NaN outside the image.
+    confidence
+        (T, C, M) in [0, 1].
+    visible
+        (T, C, M) bool: the marker really was visible and inside the image.
+    outlier
+        (T, C, M) bool: a confident detection at a wrong place.
+    """
+
+    uv: np.ndarray
+    confidence: np.ndarray
+    visible: np.ndarray
+    outlier: np.ndarray
+
+
+def _inside(uv: np.ndarray, in_front: np.ndarray, image_size: np.ndarray) -> np.ndarray:
+    w = image_size[:, 0][None, :, None]
+    h = image_size[:, 1][None, :, None]
+    with np.errstate(invalid="ignore"):
+        return (in_front & np.isfinite(uv[..., 0]) & (uv[..., 0] >= 0) & (uv[..., 0] <= w - 1)
+                & (uv[..., 1] >= 0) & (uv[..., 1] <= h - 1))
+
+
+def visibility(facing_cosine: np.ndarray, noise: DetectorNoise, rng: np.random.Generator) -> np.ndarray:
+    """Draw which observations are visible from how squarely the markers face the cameras.
+
+    Parameters
+    ----------
+    facing_cosine
+        (T, C, M) cosine between each marker's outward normal and the direction to the camera.
+
+    Returns
+    -------
+    numpy.ndarray
+        (T, C, M) bool.
+    """
+    probability = 1.0 / (1.0 + np.exp(-(facing_cosine - noise.facing_threshold) / noise.facing_softness))
+    return rng.random(facing_cosine.shape) < probability
+
+
+def simulate_detections(true_uv: np.ndarray, in_front: np.ndarray, facing_cosine: np.ndarray,
+                        image_size: np.ndarray, mirror_marker: np.ndarray, rng: np.random.Generator,
+                        noise: DetectorNoise = DetectorNoise()) -> SimulatedObservations:
+    """Simulate a heatmap detector's output.
+
+    Parameters
+    ----------
+    true_uv
+        (T, C, M, 2) px exact projections of the markers.
+    in_front
+        (T, C, M) bool, the marker is in front of the camera.
+    facing_cosine
+        (T, C, M) see :func:`visibility`.
+    image_size
+        (C, 2) width, height in px.
+    mirror_marker
+        (M,) index of each marker's left/right partner (itself for central markers).
+    rng
+        Random generator.
+    noise
+        Detector parameters.
+
+    Returns
+    -------
+    SimulatedObservations
+    """
+    T, C, M, _ = true_uv.shape
+    inside = _inside(true_uv, in_front, image_size)
+    visible = visibility(facing_cosine, noise, rng) & inside
+    detected = visible & (rng.random((T, C, M)) >= noise.dropout)
+    sigma = np.where(rng.random((T, C, M)) < noise.heavy_tail_fraction, noise.heavy_tail_sigma_px,
+                     noise.sigma_px)
+    uv = true_uv + rng.normal(size=true_uv.shape) * sigma[..., None]
+    # good detections: confident
+    confidence = np.where(detected, 1.0 - rng.beta(1.0, 40.0, size=(T, C, M)), 0.0)
+    # occluded or missed: a low-confidence guess somewhere near
+    guess = inside & ~detected
+    uv = np.where(guess[..., None], true_uv + rng.normal(size=true_uv.shape) * noise.occluded_sigma_px, uv)
+    confidence = np.where(guess, rng.uniform(0.0, 0.75, size=(T, C, M)), confidence)
+    # confident outliers among the visible ones
+    outlier = detected & (rng.random((T, C, M)) < noise.outlier_rate)
+    partner = true_uv[:, :, mirror_marker]
+    has_partner = (np.asarray(mirror_marker) != np.arange(M))[None, None, :] & _inside(
+        partner, in_front[:, :, mirror_marker], image_size)
+    swap = outlier & has_partner & (rng.random((T, C, M)) < noise.swap_fraction)
+    angle = rng.uniform(0, 2 * np.pi, size=(T, C, M))
+    radius = rng.uniform(40.0, 150.0, size=(T, C, M))
+    far = true_uv + np.stack([np.cos(angle), np.sin(angle)], -1) * radius[..., None]
+    uv = np.where(swap[..., None], partner + rng.normal(size=true_uv.shape) * noise.sigma_px, uv)
+    uv = np.where((outlier & ~swap)[..., None], far, uv)
+    confidence = np.where(outlier, rng.uniform(0.92, 1.0, size=(T, C, M)), confidence)
+    # nothing outside the image
+    off = ~inside
+    uv = np.where(off[..., None], np.nan, uv)
+    confidence = np.where(off, 0.0, np.clip(confidence, 0.0, 1.0))
+    w = image_size[:, 0][None, :, None, None] - 1
+    h = image_size[:, 1][None, :, None, None] - 1
+    limits = np.concatenate([w, h], axis=-1)
+    uv = np.clip(uv, 0.0, limits)  # NaN stays NaN
+    return SimulatedObservations(uv=uv, confidence=confidence, visible=visible, outlier=outlier)
+
+
+def simulate_labels(true_uv: np.ndarray, visible: np.ndarray, rng: np.random.Generator,
+                    sigma_px: float = 0.8, omission: float = 0.05) -> np.ndarray:
+    """Simulate manual labels of some frames.
+
+    Parameters
+    ----------
+    true_uv
+        (F, C, M, 2) px exact projections in the labelled frames.
+    visible
+        (F, C, M) bool, what a person can see.
+    rng
+        Random generator.
+    sigma_px
+        Labelling noise.
+    omission
+        Probability that a visible marker is left unlabelled.
+
+    Returns
+    -------
+    numpy.ndarray
+        (F, C, M, 2) px, NaN where unlabelled.
+    """
+    labelled = visible & (rng.random(visible.shape) >= omission)
+    uv = true_uv + rng.normal(size=true_uv.shape) * sigma_px
+    return np.where(labelled[..., None], uv, np.nan)

@@ -1,0 +1,100 @@
+"""Thin readers and writers between recon's objects and the session file.
+
+Layouts (all lengths mm, angles rad, pixels px):
+
+``/calibration/<run>``
+    ``camera_names`` (camera,), ``K`` (camera, row, col) px, ``distortion`` (camera,
+    coefficient) as OpenCV's k1 k2 p1 p2 k3, ``rvec`` (camera, xyz) rad and ``tvec``
+    (camera, xyz) mm (world -> camera, X_c = R X + t), ``image_size`` (camera, xy) px;
+    attrs ``source``, ``rms_px``.
+``/ground_truth/<run>``
+    What a simulation knows exactly: ``joints`` (frame, joint, xyz), ``markers`` (frame,
+    marker, xyz), ``rotations`` (frame, bone, xyz) Rodrigues vectors, ``group_lengths``
+    (length_group,), ``bone_lengths`` (bone,), ``marker_offsets`` (marker, xyz), ``behaviour``
+    (frame,) with names in attrs, ``stance`` (frame, paw), the names, and the skeleton
+    definition's text in the attrs.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from lab.errors import MissingDataError
+from lab.session import Session
+from recon.camera import Camera, CameraSet
+from recon.motion import BEHAVIOURS, PAWS, SimulatedMotion
+from recon.skeleton import Skeleton
+
+
+def write_calibration(session: Session, name: str, cameras: CameraSet, *, source: str,
+                      rms_px: float = float("nan"), overwrite: bool = False) -> str:
+    """Store a camera calibration as the run ``/calibration/<name>``; returns the run path."""
+    with session.new_run("calibration", name, overwrite=overwrite) as run:
+        run.write_array("camera_names", np.array(cameras.names), dims=("camera",), units="1")
+        K = np.stack([c.camera_matrix for c in cameras])
+        run.write_array("K", K, dims=("camera", "row", "col"), units="px")
+        run.write_array("distortion", np.stack([c.distortion for c in cameras]),
+                        dims=("camera", "coefficient"), units="1")
+        run.write_array("rvec", np.stack([c.rvec for c in cameras]), dims=("camera", "xyz"), units="rad")
+        run.write_array("tvec", np.stack([c.translation_mm for c in cameras]), dims=("camera", "xyz"),
+                        units="mm")
+        run.write_array("image_size", np.array([c.image_size for c in cameras], dtype=np.int64),
+                        dims=("camera", "xy"), units="px")
+        run.write_attrs("", {"source": source, "rms_px": float(rms_px)})
+    return run.path
+
+
+def read_calibration(session: Session, name: str | None = None) -> CameraSet:
+    """The cameras of ``/calibration/<name>`` (the latest run when ``name`` is None)."""
+    name = name or session.latest_run("calibration")
+    base = f"/calibration/{name}"
+    if not session.has(base):
+        raise MissingDataError(f"{session.path}: no calibration run '{name}'; runs: "
+                               f"{', '.join(session.runs('calibration')) or 'none'}")
+    names = [str(n) for n in session.read_array(f"{base}/camera_names").data]
+    K = session.read_array(f"{base}/K").data
+    dist = session.read_array(f"{base}/distortion").data
+    rvec = session.read_array(f"{base}/rvec").data
+    tvec = session.read_array(f"{base}/tvec").data
+    size = session.read_array(f"{base}/image_size").data
+    cameras = [Camera.from_opencv(n, K[i], dist[i], rvec[i], tvec[i], (int(size[i, 0]), int(size[i, 1])))
+               for i, n in enumerate(names)]
+    return CameraSet.create(cameras)
+
+
+def write_ground_truth(session: Session, name: str, skeleton: Skeleton, motion: SimulatedMotion, *,
+                       attrs: dict[str, object], extra: dict[str, tuple[np.ndarray, tuple[str, ...], str]]
+                       | None = None, overwrite: bool = False) -> str:
+    """Store a simulation's truth as the run ``/ground_truth/<name>``; returns the run path.
+
+    Parameters
+    ----------
+    extra
+        Further arrays as name -> (data, dims, units), e.g. per-observation truth flags.
+    """
+    frames = np.arange(motion.n_frames, dtype=np.int64)
+    with session.new_run("ground_truth", name, overwrite=overwrite) as run:
+        run.write_array("frame", frames, dims=("frame",), units="1")
+        run.write_array("joints", motion.joints, dims=("frame", "joint", "xyz"), units="mm")
+        run.write_array("markers", motion.markers, dims=("frame", "marker", "xyz"), units="mm")
+        run.write_array("root_position", motion.root_position, dims=("frame", "xyz"), units="mm")
+        run.write_array("rotations", motion.rotations, dims=("frame", "bone", "xyz"), units="rad")
+        run.write_array("group_lengths", motion.group_lengths, dims=("length_group",), units="mm")
+        run.write_array("bone_lengths", skeleton.bone_lengths_from_groups(motion.group_lengths),
+                        dims=("bone",), units="mm")
+        run.write_array("marker_offsets", motion.marker_offsets, dims=("marker", "xyz"), units="mm")
+        run.write_array("behaviour", motion.behaviour, dims=("frame",), units="1",
+                        attrs={"names": list(BEHAVIOURS)})
+        run.write_array("stance", motion.stance, dims=("frame", "paw"), units="1",
+                        attrs={"paws": list(PAWS)})
+        run.write_array("joint_names", np.array(skeleton.joint_names), dims=("joint",), units="1")
+        run.write_array("bone_names", np.array(skeleton.bone_names), dims=("bone",), units="1")
+        run.write_array("marker_names", np.array(skeleton.marker_names), dims=("marker",), units="1")
+        run.write_array("length_groups", np.array(skeleton.length_groups), dims=("length_group",),
+                        units="1")
+        for key, (data, dims, units) in (extra or {}).items():
+            run.write_array(key, data, dims=dims, units=units)
+        run.write_attrs("", {**attrs, "rate_hz": motion.rate_hz, "skeleton": skeleton.name,
+                             "skeleton_definition": skeleton.definition_toml,
+                             "stride_frequency_hz": motion.stride_frequency_hz})
+    return run.path

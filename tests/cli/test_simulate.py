@@ -1,0 +1,152 @@
+"""`lab simulate` and `lab demo`: a complete, consistent, deterministic session; nothing half-written."""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lab.cli.main import run
+from lab.rig import load_rig
+from lab.session import Session
+from lab.workflows import simulation
+
+ROOT = Path(__file__).resolve().parents[2]
+SIM_RIG = ROOT / "rigs" / "sim-4cam.toml"
+ACM_RIG = ROOT / "rigs" / "acm-table-2021.toml"
+
+
+def _sha(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+@pytest.fixture(scope="module")
+def session_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("sim") / "session.h5"
+    assert run(["-q", "simulate", "--rig", str(SIM_RIG), "--frames", "400", "--labels", "50",
+                "--seed", "3", "--out", str(out)]) == 0
+    return out
+
+
+def test_session_has_every_part(session_path: Path) -> None:
+    with Session.open(session_path) as s:
+        assert s.rig_toml == SIM_RIG.read_text()
+        assert s.read_array("/sync/trigger_ns").data.shape == (400,)
+        for cam in ("cam0", "cam1", "cam2", "cam3"):
+            ids = s.read_array(f"/acquisition/cameras/{cam}/frame_id").data
+            np.testing.assert_array_equal(ids, np.arange(1, 401))
+            np.testing.assert_array_equal(s.read_array(f"/acquisition/cameras/{cam}/trigger_index").data,
+                                          np.arange(400))
+        uv = s.read_array("/detection/sim/uv")
+        assert uv.data.shape == (400, 4, 43, 2) and uv.units == "px"
+        assert uv.dims == ("frame", "camera", "marker", "xy")
+        labels = s.read_array("/labels/sim/uv").data
+        assert labels.shape == (50, 4, 43, 2)
+        truth = s.read_array("/ground_truth/sim/joints")
+        assert truth.data.shape == (400, 29, 3) and truth.units == "mm"
+        assert s.read_array("/ground_truth/sim/rotations").units == "rad"
+        assert s.read_array("/ground_truth/sim/group_lengths").data.shape == (19,)
+        assert s.read_array("/ground_truth/sim/marker_offsets").data.shape == (43, 3)
+        assert s.read_attrs("/ground_truth/sim")["species"] == "rat"
+        records = s.provenance()
+        assert [r["command"] for r in records] == ["simulate"]
+        assert records[0]["parameters"]["frames"] == 400
+        assert "/detection/sim" in records[0]["outputs"]
+
+
+def test_camera_clocks_drift_as_the_rig_says(session_path: Path) -> None:
+    with Session.open(session_path) as s:
+        triggers = s.read_array("/sync/trigger_ns").data.astype(float)
+        stamps = s.read_array("/acquisition/cameras/cam2/timestamp_ns").data.astype(float)
+    slope = np.polyfit(triggers - triggers[0], stamps - stamps[0], 1)[0]
+    assert (slope - 1.0) * 1e6 == pytest.approx(35.0, abs=1.0)  # cam2: clock_drift_ppm = 35
+    assert np.diff(triggers).tolist() == [1e7] * 399  # 100 Hz, integer-microsecond timer
+
+
+def test_consistency_against_known_noise(session_path: Path) -> None:
+    check = simulation.check_simulated_session(session_path)
+    # labels have isotropic Gaussian noise of 0.8 px per axis: the distance is Rayleigh
+    # distributed, median 0.8 * sqrt(2 ln 2) = 0.942 px, 95th percentile 0.8 * sqrt(2 ln 20) = 1.96 px
+    assert check.label_error_px[0] == pytest.approx(0.8 * math.sqrt(2 * math.log(2)), rel=0.06)
+    assert check.label_error_px[1] == pytest.approx(0.8 * math.sqrt(2 * math.log(20)), rel=0.08)
+    # confident detections triangulate to the true markers within a few mm (1.5 px noise at ~1.5 m)
+    assert check.triangulation_error_mm[0] < 5.0
+    assert check.triangulated_fraction > 0.7
+
+
+def test_occlusion_and_outlier_rates(session_path: Path) -> None:
+    with Session.open(session_path) as s:
+        visible = s.read_array("/ground_truth/sim/visible").data
+        outlier = s.read_array("/ground_truth/sim/outlier").data
+        confidence = s.read_array("/detection/sim/confidence").data
+    occluded = 1.0 - visible.mean()
+    assert 0.2 <= occluded <= 0.5  # >= 20 % occluded observations, as real data have
+    assert 0.001 < outlier.mean() < 0.01
+    assert np.all(confidence[outlier] > 0.9)  # outliers are confident: that is what makes them hard
+    assert np.mean(confidence[~visible] > 0.9) < 0.01
+
+
+def test_same_seed_same_session_other_seed_other_animal(tmp_path: Path, session_path: Path) -> None:
+    again = tmp_path / "again.h5"
+    other = tmp_path / "other.h5"
+    assert run(["-q", "simulate", "--rig", str(SIM_RIG), "-n", "400", "--labels", "50", "--seed", "3",
+                "--out", str(again)]) == 0
+    assert run(["-q", "simulate", "--rig", str(SIM_RIG), "-n", "400", "--labels", "50", "--seed", "4",
+                "--out", str(other)]) == 0
+    with Session.open(session_path) as a, Session.open(again) as b, Session.open(other) as c:
+        for path in ("/detection/sim/uv", "/ground_truth/sim/joints", "/labels/sim/uv"):
+            np.testing.assert_array_equal(a.read_array(path).data, b.read_array(path).data)
+        assert not np.allclose(a.read_array("/ground_truth/sim/group_lengths").data,
+                               c.read_array("/ground_truth/sim/group_lengths").data)
+
+
+def test_existing_session_is_kept_without_overwrite(tmp_path: Path, session_path: Path,
+                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    target = tmp_path / "keep.h5"
+    target.write_bytes(session_path.read_bytes())
+    before = _sha(target)
+    assert run(["simulate", "--rig", str(SIM_RIG), "-n", "50", "--out", str(target)]) == 4
+    err = capsys.readouterr().err
+    assert "already exists" in err and "--overwrite" in err
+    assert _sha(target) == before
+
+
+def test_a_real_rig_is_refused_and_nothing_is_written(tmp_path: Path,
+                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    target = tmp_path / "never.h5"
+    assert run(["simulate", "--rig", str(ACM_RIG), "-n", "50", "--out", str(target)]) == 3
+    err = capsys.readouterr().err
+    assert "acm-table-2021.toml" in err and "simulated cameras" in err and "cam1" in err
+    assert "Traceback" not in err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_failure_midway_leaves_the_old_session_and_no_debris(tmp_path: Path, session_path: Path,
+                                                               monkeypatch: pytest.MonkeyPatch) -> None:
+    target = tmp_path / "old.h5"
+    target.write_bytes(session_path.read_bytes())
+    before = _sha(target)
+
+    def disk_full(*args: object, **kwargs: object) -> str:
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(simulation, "write_ground_truth", disk_full)
+    with pytest.raises(OSError):
+        simulation.simulate_session(load_rig(SIM_RIG), target,
+                                    simulation.SimulationSettings(frames=60, labelled_frames=5),
+                                    overwrite=True)
+    assert _sha(target) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["old.h5"]
+
+
+def test_demo_prints_a_summary(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert run(["-q", "demo", "--out", str(tmp_path / "demo"), "--frames", "200"]) == 0
+    out = capsys.readouterr().out
+    assert "200 frames at 100 Hz" in out
+    assert "triangulating confident detections" in out
+    assert (tmp_path / "demo" / "session.h5").is_file()
+    median_mm = float(out.split("median ")[1].split(" mm")[0])
+    assert 0.0 < median_mm < 5.0
