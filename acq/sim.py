@@ -9,6 +9,7 @@ Deterministic given the seed.
 from __future__ import annotations
 
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -97,7 +98,7 @@ class SimCamera:
     drop_probability: float = 0.0
     seed: int = 0
     settings: CameraSettings | None = None
-    _pending: list[tuple[int, int]] = field(default_factory=list, repr=False)
+    _pending: deque[tuple[int, int]] = field(default_factory=deque, repr=False)
     _fed: int = field(default=0, repr=False)
     _open: bool = field(default=False, repr=False)
     _running: bool = field(default=False, repr=False)
@@ -127,7 +128,7 @@ class SimCamera:
     def grab(self, timeout_s: float = 0.0) -> Frame | None:
         if not self._pending:
             return None
-        frame_id, stamp = self._pending.pop(0)
+        frame_id, stamp = self._pending.popleft()
         return Frame(frame_id, stamp, time.monotonic_ns())
 
     def stop(self) -> None:

@@ -150,3 +150,25 @@ def test_demo_prints_a_summary(tmp_path: Path, capsys: pytest.CaptureFixture[str
     assert (tmp_path / "demo" / "session.h5").is_file()
     median_mm = float(out.split("median ")[1].split(" mm")[0])
     assert 0.0 < median_mm < 5.0
+
+
+@pytest.mark.parametrize("edit,fragments", [
+    (lambda t: t.replace("frame_rate_hz = 100", "frame_rate_hz = \"fast\""),
+     ["sync.frame_rate_hz", "expected a number", "'fast'"]),
+    (lambda t: t.replace("[animal]", "[animal\n"), ["invalid TOML at line"]),
+    (lambda t: t.replace('skeleton = "acm-rodent"', 'skeleton = "broken.toml"'),
+     ["broken.toml", "bones[0]"]),
+])
+def test_bad_rig_or_skeleton_writes_nothing(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                           edit, fragments: list[str]) -> None:
+    rig = tmp_path / "rig.toml"
+    rig.write_text(edit(SIM_RIG.read_text()))
+    (tmp_path / "broken.toml").write_text("[skeleton]\nname = 'x'\nroot = 'a'\n[[bones]]\nname = 'b'\n")
+    out = tmp_path / "out"
+    out.mkdir()
+    assert run(["simulate", "--rig", str(rig), "-n", "20", "--out", str(out / "s.h5")]) == 3
+    err = capsys.readouterr().err
+    for fragment in fragments:
+        assert fragment in err
+    assert "Traceback" not in err
+    assert list(out.iterdir()) == []
