@@ -22,16 +22,14 @@ import importlib.resources
 import logging
 import math
 import re
-import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import (BaseModel, ConfigDict, Field, PrivateAttr, Strict, ValidationError,
-                      model_validator)
+from pydantic import (BaseModel, ConfigDict, Field, PrivateAttr, Strict, model_validator)
 
 from lab.errors import RigFileError
-from lab.validation import (Problems, describe_toml_error, describe_validation_error,
-                            format_key_path, format_number, raise_problems, show_value, suggest)
+from lab.validation import (Problems, format_number, parse_toml_model,
+                            raise_problems, show_value, suggest)
 
 log = logging.getLogger(__name__)
 
@@ -609,14 +607,7 @@ def parse_rig(text: str, source: str = "<string>", base_dir: str | Path | None =
     RigFileError
         If the text is not TOML or does not match the schema (every problem, one per line).
     """
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise RigFileError(f"{source}: {describe_toml_error(exc)}") from None
-    try:
-        rig = Rig.model_validate(data)
-    except ValidationError as exc:
-        raise RigFileError(describe_validation_error(exc, source, Rig)) from None
+    rig = parse_toml_model(text, source, Rig, RigFileError)
     rig._source = source
     rig._text = text
     rig._base_dir = Path(base_dir).resolve() if base_dir is not None else None

@@ -24,11 +24,36 @@ from pydantic import BaseModel, ValidationError
 from pydantic_core import PydanticCustomError
 
 __all__ = [
-    "Problems", "describe_toml_error", "describe_validation_error", "format_key_path",
+    "Problems", "describe_toml_error", "parse_toml_model", "describe_validation_error", "format_key_path",
     "format_number", "raise_problems", "show_value", "suggest",
 ]
 
 Loc = tuple[str | int, ...]
+M = typing.TypeVar("M", bound=BaseModel)
+
+
+def parse_toml_model(text: str, source: str, model: type[M], error: type[Exception]) -> M:
+    """Parse TOML text and validate it as ``model``, raising ``error`` with readable lines.
+
+    Parameters
+    ----------
+    text
+        The TOML document.
+    source
+        The file name (or label) for messages.
+    model
+        The pydantic model of the whole document.
+    error
+        The exception class to raise (a :class:`lab.errors.ConfigError` subclass).
+    """
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise error(f"{source}: {describe_toml_error(exc)}") from None
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        raise error(describe_validation_error(exc, source, model)) from None
 
 
 class Problems(list[tuple[Loc, str]]):

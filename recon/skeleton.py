@@ -38,17 +38,17 @@ from __future__ import annotations
 
 import logging
 import math
-import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from lab.errors import ConfigError, SkeletonDefinitionError
-from lab.validation import describe_toml_error, describe_validation_error
+from lab.rig import builtin_skeleton_names
+from lab.validation import parse_toml_model
 
 log = logging.getLogger(__name__)
 
@@ -416,14 +416,7 @@ class Skeleton:
             Malformed TOML, a wrong key or value, or an impossible skeleton; the message
             names the file, the key path and what was expected.
         """
-        try:
-            raw = tomllib.loads(text)
-        except tomllib.TOMLDecodeError as exc:
-            raise SkeletonDefinitionError(f"{source}: {describe_toml_error(exc)}") from None
-        try:
-            spec = SkeletonFile.model_validate(raw)
-        except ValidationError as exc:
-            raise SkeletonDefinitionError(describe_validation_error(exc, source, SkeletonFile)) from None
+        spec = parse_toml_model(text, source, SkeletonFile, SkeletonDefinitionError)
         return _build(spec, source, text)
 
 
@@ -675,9 +668,8 @@ def _build(spec: SkeletonFile, source: str, text: str) -> Skeleton:
 
 
 def builtin_skeletons() -> list[str]:
-    """Names of the skeleton definitions shipped with kinelab."""
-    folder = resources.files(_BUILTIN_PACKAGE)
-    return sorted(p.name[: -len(".toml")] for p in folder.iterdir() if p.name.endswith(".toml"))
+    """Names of the skeleton definitions shipped with kinelab (``recon/skeletons/*.toml``)."""
+    return builtin_skeleton_names()
 
 
 def load_skeleton(name_or_path: str | Path) -> Skeleton:

@@ -432,7 +432,7 @@ def test_relative_skeleton_path_resolves_against_rig_folder(
     (rig_dir / "skel").mkdir(parents=True)
     skel = rig_dir / "skel" / "custom.toml"
     skel.write_text("# skeleton\n")
-    rig_path = write(rig_dir, VALID, "lab.toml")
+    write(rig_dir, VALID, "lab.toml")
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
     monkeypatch.chdir(elsewhere)
