@@ -33,6 +33,7 @@ import numpy.typing as npt
 import torch
 
 from lab.errors import InputDataError
+from recon.rotations import (rotation_matrix_from_rvec, rvec_from_rotation_matrix)
 
 logger = logging.getLogger(__name__)
 
@@ -46,7 +47,6 @@ ROTATION_TOLERANCE = 1e-6
 UNDISTORT_TOLERANCE = 1e-12
 #: Default iteration cap of :func:`undistort_points`; realistic lenses need fewer than 10.
 UNDISTORT_MAX_ITERATIONS = 50
-_SMALL_ANGLE_SQUARED = 1e-8  # below this theta**2 (rad**2) Rodrigues uses its Taylor series
 
 ArrayLike = npt.ArrayLike
 
@@ -100,67 +100,6 @@ def _check_rotation(rotation: np.ndarray, camera_name: str) -> None:
             f"camera {camera_name!r}: field 'rotation' must be a proper rotation matrix "
             f"(orthonormal with determinant +1, within {ROTATION_TOLERANCE}); got "
             f"max|R^T R - I| = {orthonormality_error:.3g} and det R = {determinant:.6g}")
-
-
-# --------------------------------------------------------------------------- rotations
-
-
-def rotation_matrix_from_rvec_torch(rvec: torch.Tensor) -> torch.Tensor:
-    """Rodrigues' formula, differentiable everywhere (Taylor series near the identity).
-
-    Takes rotation vectors (axis times angle) of shape ``(..., xyz)``, rad, and returns
-    rotation matrices of shape ``(..., 3, 3)`` with the same dtype and device.
-    """
-    theta_squared = (rvec * rvec).sum(-1)
-    small = theta_squared < _SMALL_ANGLE_SQUARED
-    safe_theta_squared = torch.where(small, torch.ones_like(theta_squared), theta_squared)
-    theta = torch.sqrt(safe_theta_squared)
-    sin_ratio = torch.where(small, 1 - theta_squared / 6 + theta_squared**2 / 120,
-                            torch.sin(theta) / theta)
-    cos_ratio = torch.where(small, 0.5 - theta_squared / 24 + theta_squared**2 / 720,
-                            (1 - torch.cos(theta)) / safe_theta_squared)
-    rx, ry, rz = rvec.unbind(-1)
-    zero = torch.zeros_like(rx)
-    skew = torch.stack([zero, -rz, ry, rz, zero, -rx, -ry, rx, zero], -1)
-    skew = skew.reshape(*rvec.shape[:-1], 3, 3)
-    identity = torch.eye(3, dtype=rvec.dtype, device=rvec.device)
-    return identity + sin_ratio[..., None, None] * skew + cos_ratio[..., None, None] * (skew @ skew)
-
-
-def rotation_matrix_from_rvec(rvec: ArrayLike) -> np.ndarray:
-    """Rotation matrices ``(..., 3, 3)`` from rotation vectors ``(..., xyz)`` rad (numpy)."""
-    tensor = torch.tensor(np.asarray(rvec, dtype=np.float64))
-    return rotation_matrix_from_rvec_torch(tensor).numpy()
-
-
-def rvec_from_rotation_matrix(rotation: ArrayLike) -> np.ndarray:
-    """Rotation vectors from rotation matrices (as ``cv2.Rodrigues``), accurate at every angle.
-
-    The angle is ``atan2(sin, cos)``; the axis comes from the antisymmetric part of R, or,
-    beyond 90 degrees, from the largest column of the symmetric part (so angles near pi
-    keep full precision, where ``cv2.Rodrigues`` loses about 1e-7 rad). Takes proper
-    rotation matrices ``(..., 3, 3)``; returns ``(..., xyz)`` rad with norm in ``[0, pi]``.
-    """
-    r = np.asarray(rotation, dtype=np.float64)
-    twice_sine_axis = np.stack([r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0],
-                                r[..., 1, 0] - r[..., 0, 1]], -1)
-    sine = np.linalg.norm(twice_sine_axis, axis=-1) / 2
-    cosine = (np.trace(r, axis1=-2, axis2=-1) - 1) / 2
-    angle = np.arctan2(sine, cosine)
-    # Up to 90 degrees: rvec = (2 sin(angle) axis) * angle / (2 sin(angle)); angle/sin -> 1 at 0.
-    ratio = np.where(sine > 1e-300, angle / np.where(sine > 1e-300, sine, 1.0), 1.0)
-    rvec = twice_sine_axis * (ratio / 2)[..., None]
-    # Beyond: (R + R^T) / 2 - cos I = (1 - cos) axis axis^T; its largest column gives the axis.
-    obtuse = cosine < 0
-    if np.any(obtuse):
-        symmetric = (r[obtuse] + np.swapaxes(r[obtuse], -1, -2)) / 2 \
-            - cosine[obtuse][:, None, None] * np.eye(3)
-        column = np.argmax(np.diagonal(symmetric, axis1=-2, axis2=-1), axis=-1)
-        axis = np.take_along_axis(symmetric, column[:, None, None], axis=-1)[..., 0]
-        axis /= np.linalg.norm(axis, axis=-1, keepdims=True)
-        sign = np.where(np.sum(axis * twice_sine_axis[obtuse], axis=-1) < 0, -1.0, 1.0)
-        rvec[obtuse] = axis * (sign * angle[obtuse])[:, None]
-    return rvec
 
 
 # --------------------------------------------------------------------------- cameras
@@ -424,7 +363,7 @@ class CameraTensors:
     """Stacked camera parameters as torch tensors, for :func:`project_torch` and optimisers.
 
     Any field may require grad (for calibration refinement); build the rotation from
-    rotation vectors with :func:`rotation_matrix_from_rvec_torch` to optimise it. Shapes:
+    rotation vectors with :func:`recon.rotations.rotation_matrix_from_rvec_torch` to optimise it. Shapes:
     ``focal_px`` and ``principal_point_px`` ``(camera, xy)`` px, ``distortion``
     ``(camera, coefficient)`` = (C, 5), ``rotation`` (world to camera) ``(camera, 3, 3)``,
     ``translation_mm`` ``(camera, xyz)`` mm.

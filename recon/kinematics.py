@@ -16,39 +16,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from recon.rotations import rotation_matrix_from_rvec_torch as rodrigues
 from recon.skeleton import Skeleton
-
-_SMALL_ANGLE_SQ = 1e-12  # below this |r|^2 the series expansions are exact to float64
-
-
-def rodrigues(rvec: torch.Tensor) -> torch.Tensor:
-    """Rotation matrices from rotation vectors (Rodrigues' formula), safe and smooth at zero.
-
-    Parameters
-    ----------
-    rvec
-        (..., 3) rotation vectors, rad.
-
-    Returns
-    -------
-    torch.Tensor
-        (..., 3, 3) rotation matrices ``I + A [r]x + B [r]x^2`` with
-        ``A = sin(t)/t`` and ``B = (1 - cos(t))/t^2``, ``t = |r|``; the series
-        ``A = 1 - t^2/6``, ``B = 1/2 - t^2/24`` is used near zero so values and
-        gradients are finite there.
-    """
-    theta_sq = (rvec * rvec).sum(-1)
-    small = theta_sq < _SMALL_ANGLE_SQ
-    safe_sq = torch.where(small, torch.ones_like(theta_sq), theta_sq)
-    theta = torch.sqrt(safe_sq)
-    a = torch.where(small, 1.0 - theta_sq / 6.0, torch.sin(theta) / theta)
-    b = torch.where(small, 0.5 - theta_sq / 24.0, (1.0 - torch.cos(theta)) / safe_sq)
-    x, y, z = rvec.unbind(-1)
-    zero = torch.zeros_like(x)
-    skew = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], dim=-1).reshape(rvec.shape + (3,))
-    eye = torch.eye(3, dtype=rvec.dtype, device=rvec.device)
-    return eye + a[..., None, None] * skew + b[..., None, None] * (skew @ skew)
-
 
 @dataclass(frozen=True)
 class PoseGeometry:

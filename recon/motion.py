@@ -34,6 +34,7 @@ from scipy.ndimage import gaussian_filter1d
 from scipy.spatial.transform import Rotation
 
 from recon.kinematics import KinematicTree
+from recon.rotations import MIRROR_ROTATION_VECTOR
 from recon.skeleton import Skeleton
 
 log = logging.getLogger(__name__)
@@ -354,7 +355,7 @@ def simulate_motion(skeleton: Skeleton, *, n_frames: int, rate_hz: float, specie
     # --- relative joint angles (deg) ---
     B = skeleton.n_bones
     rotations = np.zeros((T, B, 3))
-    mirror = np.array([1.0, -1.0, -1.0])
+    mirror = MIRROR_ROTATION_VECTOR
     for name, angles in _NEUTRAL_DEG.items():
         b = skeleton.bone_index(name)
         rotations[:, b] = np.radians(angles)

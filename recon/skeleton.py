@@ -37,7 +37,6 @@ frame; bone-local x is the animal's right, y dorsal, z along the bone.
 from __future__ import annotations
 
 import logging
-import math
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -49,6 +48,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from lab.errors import ConfigError, SkeletonDefinitionError
 from lab.rig import builtin_skeleton_names
 from lab.validation import parse_toml_model
+from recon.rotations import MIRROR_ROTATION_VECTOR, rotation_matrix_from_rvec
 
 log = logging.getLogger(__name__)
 
@@ -176,29 +176,6 @@ class SkeletonFile(_Strict):
 # The validated in-memory skeleton
 # --------------------------------------------------------------------------------------------
 
-def rotation_matrix_from_vector(rvec: np.ndarray) -> np.ndarray:
-    """Rodrigues map of one rotation vector (numpy, for constants; FK uses the torch version).
-
-    Parameters
-    ----------
-    rvec
-        (3,) rotation vector, rad.
-
-    Returns
-    -------
-    numpy.ndarray
-        (3, 3) rotation matrix.
-    """
-    rvec = np.asarray(rvec, dtype=float)
-    theta = float(np.linalg.norm(rvec))
-    if theta < 1e-12:
-        return np.eye(3)
-    k = rvec / theta
-    kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + math.sin(theta) * kx + (1.0 - math.cos(theta)) * kx @ kx
-
-
-_MIRROR_AXIS = np.array([1.0, -1.0, -1.0])  # how a rotation vector's components change under x -> -x
 
 
 @dataclass(frozen=True, eq=False)
@@ -521,8 +498,8 @@ def _build(spec: SkeletonFile, source: str, text: str) -> Skeleton:
         bone_group[i] = groups.index(src.length)
         rvec = np.radians(np.array(src.rest_rotation_deg or (0.0, 0.0, 0.0)))
         if mirrored:
-            rvec = rvec * _MIRROR_AXIS
-        rest[i] = rotation_matrix_from_vector(rvec)
+            rvec = rvec * MIRROR_ROTATION_VECTOR
+        rest[i] = rotation_matrix_from_rvec(rvec)
         where = f"bones[{by_name[src.name]}].limits_deg"
         for axis, interval in (src.limits_deg or {}).items():
             if axis not in src.free:

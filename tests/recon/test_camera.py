@@ -18,11 +18,13 @@ from recon.camera import (
     project,
     project_torch,
     radial_fold_radius_squared,
+    undistort_points,
+    undistort_points_px,
+)
+from recon.rotations import (
     rotation_matrix_from_rvec,
     rotation_matrix_from_rvec_torch,
     rvec_from_rotation_matrix,
-    undistort_points,
-    undistort_points_px,
 )
 
 IMAGE_SIZE = (1280, 1024)

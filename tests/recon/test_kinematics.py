@@ -9,7 +9,8 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from recon.kinematics import KinematicTree, rodrigues
+from recon.kinematics import KinematicTree
+from recon.rotations import rotation_matrix_from_rvec_torch as rodrigues
 from recon.latent import INVERSE_CLAMP, ROOT_SCALE_MM, PoseSpace
 from recon.skeleton import Skeleton, load_skeleton
 
