@@ -67,6 +67,45 @@ class Frame:
     image: np.ndarray | None = None
 
 
+@dataclass(frozen=True, eq=False)
+class FrameRecord:
+    """Per-frame metadata of one camera over a recording (what ``/acquisition/cameras/<cam>`` holds).
+
+    Attributes
+    ----------
+    frame_id
+        (K,) int64 hardware frame ids (1..65535, wrapping).
+    timestamp_ns
+        (K,) int64 camera-clock timestamps, ns.
+    trigger_index
+        (K,) int64 index of the trigger that exposed each frame, -1 where unmatched.
+    """
+
+    frame_id: np.ndarray
+    timestamp_ns: np.ndarray
+    trigger_index: np.ndarray
+
+    @classmethod
+    def create(cls, frame_id: object, timestamp_ns: object, trigger_index: object) -> "FrameRecord":
+        """Validated constructor: three 1-D integer arrays of one length, ids in 1..65535."""
+        arrays = [np.asarray(a) for a in (frame_id, timestamp_ns, trigger_index)]
+        for name, arr in zip(("frame_id", "timestamp_ns", "trigger_index"), arrays):
+            if arr.ndim != 1 or not (np.issubdtype(arr.dtype, np.integer) or arr.size == 0):
+                raise ValueError(f"{name} must be a 1-D integer array, got {arr.dtype} {arr.shape}")
+        if len({len(a) for a in arrays}) != 1:
+            raise ValueError("frame_id, timestamp_ns and trigger_index must have one length")
+        ids = arrays[0]
+        if ids.size and (ids.min() < 1 or ids.max() > FRAME_ID_MODULUS):
+            raise ValueError(f"frame ids must lie in 1..{FRAME_ID_MODULUS}")
+        out = [a.astype(np.int64) for a in arrays]
+        for a in out:
+            a.setflags(write=False)
+        return cls(*out)
+
+    def __len__(self) -> int:
+        return len(self.frame_id)
+
+
 @runtime_checkable
 class Camera(Protocol):
     """A triggered camera (Aravis, pylon and the simulated twin implement this)."""

@@ -13,6 +13,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from acq.camera import FrameRecord
 from lab.session import Session
 
 
@@ -26,14 +27,12 @@ def write_sync(session: Session, trigger_ns: np.ndarray, clock_map: np.ndarray, 
     session.write_attrs("/sync", dict(attrs))
 
 
-def write_camera_frames(session: Session, camera: str, record: Mapping[str, np.ndarray], *,
+def write_camera_frames(session: Session, camera: str, record: FrameRecord, *,
                         attrs: Mapping[str, object]) -> None:
     """Store one camera's per-frame metadata under ``/acquisition/cameras/<camera>``."""
     base = f"/acquisition/cameras/{camera}"
-    session.write_array(f"{base}/frame_id", np.asarray(record["frame_id"], dtype=np.int64),
-                        dims=("frame",), units="1")
-    session.write_array(f"{base}/timestamp_ns", np.asarray(record["timestamp_ns"], dtype=np.int64),
-                        dims=("frame",), units="ns", attrs={"clock": "camera"})
-    session.write_array(f"{base}/trigger_index", np.asarray(record["trigger_index"], dtype=np.int64),
-                        dims=("frame",), units="1")
+    session.write_array(f"{base}/frame_id", record.frame_id, dims=("frame",), units="1")
+    session.write_array(f"{base}/timestamp_ns", record.timestamp_ns, dims=("frame",), units="ns",
+                        attrs={"clock": "camera"})
+    session.write_array(f"{base}/trigger_index", record.trigger_index, dims=("frame",), units="1")
     session.write_attrs(base, dict(attrs))

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from acq.camera import CameraSettings, Frame, frame_ids
+from acq.camera import CameraSettings, Frame, FrameRecord, frame_ids
 
 NS_PER_S = 1_000_000_000
 
@@ -79,6 +79,8 @@ class SimTrigger:
             return np.zeros((0, 2), dtype=np.int64)
         span = int(trigger_ns[-1] - trigger_ns[0])
         teensy = trigger_ns[0] + np.arange(0, span + 1, int(every_s * NS_PER_S), dtype=np.int64)
+        if teensy[-1] != trigger_ns[-1]:  # always close with the last trigger: >= 2 pairs to fit
+            teensy = np.append(teensy, trigger_ns[-1])
         return np.stack([teensy, host.read(teensy)], axis=1)
 
 
@@ -123,7 +125,7 @@ class SimCamera:
             return  # a stopped camera ignores its trigger line
         record = self.acquire(np.asarray(trigger_ns, dtype=np.int64), start_index=self._fed)
         self._fed += len(trigger_ns)
-        self._pending.extend(zip(record["frame_id"].tolist(), record["timestamp_ns"].tolist()))
+        self._pending.extend(zip(record.frame_id.tolist(), record.timestamp_ns.tolist()))
 
     def grab(self, timeout_s: float = 0.0) -> Frame | None:
         if not self._pending:
@@ -139,7 +141,7 @@ class SimCamera:
         self._open = False
 
     # --- batch simulation -------------------------------------------------------------
-    def acquire(self, trigger_ns: np.ndarray, start_index: int = 0) -> dict[str, np.ndarray]:
+    def acquire(self, trigger_ns: np.ndarray, start_index: int = 0) -> FrameRecord:
         """Frames for a block of triggers at once (what a whole recording would deliver).
 
         Parameters
@@ -147,19 +149,40 @@ class SimCamera:
         trigger_ns
             (N,) int64 master-clock trigger times.
         start_index
-            Index of the first of these triggers in the recording (so ids and random draws
-            continue across blocks).
+            Index of the first of these triggers in the recording. The random draws of a
+            trigger depend only on its index, so a recording fed in blocks of any size gives
+            exactly the frames of one batch.
 
         Returns
         -------
-        dict
-            ``frame_id`` (K,), ``timestamp_ns`` (K,) camera clock, ``trigger_index`` (K,) the
-            index of the trigger that exposed each delivered frame (K <= N when frames drop).
+        FrameRecord
+            K <= N frames (fewer when frames drop); ``trigger_index`` says which trigger
+            exposed each delivered frame.
         """
+        trigger_ns = np.asarray(trigger_ns, dtype=np.int64)
         n = len(trigger_ns)
-        rng = np.random.default_rng([self.seed, start_index, n])
         index = start_index + np.arange(n, dtype=np.int64)
+        jitter, drop = self._draws(start_index, n)
         ids = frame_ids(self.first_frame_id + start_index, n)
-        stamps = self.clock.read(trigger_ns, rng)
-        kept = rng.random(n) >= self.drop_probability
-        return {"frame_id": ids[kept], "timestamp_ns": stamps[kept], "trigger_index": index[kept]}
+        stamps = self.clock.read(trigger_ns)
+        if self.clock.jitter_ns > 0:
+            stamps = stamps + np.round(jitter * self.clock.jitter_ns).astype(np.int64)
+        kept = drop >= self.drop_probability
+        return FrameRecord.create(ids[kept], stamps[kept], index[kept])
+
+    def _draws(self, start: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """Standard-normal jitter and uniform drop draws for triggers start .. start + n - 1."""
+        if n == 0:
+            return np.zeros(0), np.ones(0)
+        first, last = start // _DRAW_BLOCK, (start + n - 1) // _DRAW_BLOCK
+        normal, uniform = [], []
+        for block in range(first, last + 1):
+            rng = np.random.default_rng([self.seed, block])
+            normal.append(rng.standard_normal(_DRAW_BLOCK))
+            uniform.append(rng.random(_DRAW_BLOCK))
+        offset = start - first * _DRAW_BLOCK
+        return (np.concatenate(normal)[offset:offset + n], np.concatenate(uniform)[offset:offset + n])
+
+
+#: Triggers per block of random draws of a simulated camera (draws depend on the index only).
+_DRAW_BLOCK = 4096

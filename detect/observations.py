@@ -102,7 +102,7 @@ class MarkerDetections:
     uv
         (T, C, M, 2) px, NaN where the detector gave nothing (e.g. outside the image).
     confidence
-        (T, C, M) in [0, 1]; 0 where ``uv`` is NaN.
+        (T, C, M) in [0, 1]; set to 0 where ``uv`` is NaN (a missing point is never valid).
     camera_names, marker_names
         (C,) and (M,) names.
     model
@@ -128,8 +128,11 @@ class MarkerDetections:
         if conf.shape != uv_.shape[:-1]:
             raise InputDataError(f"{source}: confidence: expected shape (frame, camera, marker) = "
                                  f"{uv_.shape[:-1]}, got {conf.shape}")
+        missing = np.isnan(uv_[..., 0])
+        conf = np.where(missing, 0.0, conf)  # e.g. DeepLabCut writes NaN confidence for NaN points
         if not np.all(np.isfinite(conf)) or conf.min(initial=0.0) < 0 or conf.max(initial=0.0) > 1:
-            raise InputDataError(f"{source}: confidence: expected finite values in [0, 1]")
+            raise InputDataError(f"{source}: confidence: expected finite values in [0, 1] where uv is "
+                                 "given")
         for arr in (frames_, uv_, conf):
             arr.setflags(write=False)
         return cls(frames_, uv_, conf, cams, marks, str(model))

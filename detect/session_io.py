@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from lab.errors import MissingDataError
 from lab.session import Session
 from detect.observations import MarkerDetections, MarkerLabels
 
@@ -48,18 +47,9 @@ def write_detections(session: Session, name: str, detections: MarkerDetections, 
     return run.path
 
 
-def _run(session: Session, kind: str, name: str | None) -> str:
-    name = name or session.latest_run(kind)
-    base = f"/{kind}/{name}"
-    if not session.has(base):
-        raise MissingDataError(f"{session.path}: no {kind} run '{name}'; runs: "
-                               f"{', '.join(session.runs(kind)) or 'none'}")
-    return base
-
-
 def read_labels(session: Session, name: str | None = None) -> MarkerLabels:
     """The labels of ``/labels/<name>`` (the latest run when ``name`` is None)."""
-    base = _run(session, "labels", name)
+    base = session.run_path("labels", name)
     return MarkerLabels.create(
         session.read_array(f"{base}/frame").data, session.read_array(f"{base}/uv").data,
         session.read_array(f"{base}/camera_names").data, session.read_array(f"{base}/marker_names").data,
@@ -68,7 +58,7 @@ def read_labels(session: Session, name: str | None = None) -> MarkerLabels:
 
 def read_detections(session: Session, name: str | None = None) -> MarkerDetections:
     """The detections of ``/detection/<name>`` (the latest run when ``name`` is None)."""
-    base = _run(session, "detection", name)
+    base = session.run_path("detection", name)
     return MarkerDetections.create(
         session.read_array(f"{base}/frame").data, session.read_array(f"{base}/uv").data,
         session.read_array(f"{base}/confidence").data, session.read_array(f"{base}/camera_names").data,

@@ -74,11 +74,12 @@ class SimulatedObservations:
 
 
 def _inside(uv: np.ndarray, in_front: np.ndarray, image_size: np.ndarray) -> np.ndarray:
+    """On the sensor: pixel centres are integers, so the image spans -0.5 .. size - 0.5."""
     w = image_size[:, 0][None, :, None]
     h = image_size[:, 1][None, :, None]
     with np.errstate(invalid="ignore"):
-        return (in_front & np.isfinite(uv[..., 0]) & (uv[..., 0] >= 0) & (uv[..., 0] <= w - 1)
-                & (uv[..., 1] >= 0) & (uv[..., 1] <= h - 1))
+        return (in_front & np.isfinite(uv[..., 0]) & (uv[..., 0] >= -0.5) & (uv[..., 0] <= w - 0.5)
+                & (uv[..., 1] >= -0.5) & (uv[..., 1] <= h - 0.5))
 
 
 def visibility(facing_cosine: np.ndarray, noise: DetectorNoise, rng: np.random.Generator) -> np.ndarray:
@@ -153,10 +154,9 @@ def simulate_detections(true_uv: np.ndarray, in_front: np.ndarray, facing_cosine
     off = ~inside
     uv = np.where(off[..., None], np.nan, uv)
     confidence = np.where(off, 0.0, np.clip(confidence, 0.0, 1.0))
-    w = image_size[:, 0][None, :, None, None] - 1
-    h = image_size[:, 1][None, :, None, None] - 1
-    limits = np.concatenate([w, h], axis=-1)
-    uv = np.clip(uv, 0.0, limits)  # NaN stays NaN
+    upper = np.concatenate([image_size[:, 0][None, :, None, None], image_size[:, 1][None, :, None, None]],
+                           axis=-1) - 0.5
+    uv = np.clip(uv, -0.5, upper)  # detections stay on the sensor; NaN stays NaN
     return SimulatedObservations(uv=uv, confidence=confidence, visible=visible, outlier=outlier)
 
 

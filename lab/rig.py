@@ -45,6 +45,8 @@ _Float = Annotated[float, Strict()]  # strict float still accepts TOML integers
 _Bool = Annotated[bool, Strict()]
 _Str = Annotated[str, Strict()]
 _Name = Annotated[str, Strict(), Field(min_length=1)]
+#: Names that become HDF5 group and file names: no '/', no leading '.', no spaces.
+_Ident = Annotated[str, Strict(), Field(min_length=1, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")]
 _Vec3 = tuple[_Float, _Float, _Float]
 
 PixelFormat = Literal["Mono8", "Mono10", "Mono12", "Mono16", "BayerRG8", "RGB8"]
@@ -163,7 +165,7 @@ class Camera(_Model):
         Simulated-camera geometry; required for backend "sim", forbidden otherwise.
     """
 
-    name: _Name
+    name: _Ident
     backend: Literal["aravis", "pylon", "sim"]
     id: _Str | None = None
     model: _Str | None = None
@@ -278,7 +280,7 @@ class Imu(_Model):
         Teensy pin of the SPI chip select.
     """
 
-    name: _Name
+    name: _Ident
     placement: _Name
     gyro_range_dps: Literal[250, 500, 1000, 2000]
     accel_range_g: Literal[2, 4, 8, 16]

@@ -570,6 +570,21 @@ class Session:
 
         return max(names, key=key)
 
+    def run_path(self, kind: str, name: str | None = None) -> str:
+        """The path ``/<kind>/<name>`` of a committed run; the latest one when ``name`` is None.
+
+        Raises
+        ------
+        MissingDataError
+            If there is no such run; the message lists the runs of that kind.
+        """
+        if name is None:
+            name = self.latest_run(kind)
+        elif name not in self.runs(kind):
+            raise MissingDataError(f"session '{self._path}' has no {kind} run '{name}'; its {kind} "
+                                   f"runs are: {', '.join(self.runs(kind)) or 'none'}")
+        return f"/{check_run_kind(kind)}/{name}"
+
     # ------------------------------------------------------------------ provenance
 
     def log_step(self, command: str, parameters: Mapping[str, Any], started_utc: Any,

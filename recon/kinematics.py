@@ -124,6 +124,12 @@ class KinematicTree:
         joints = torch.cat([root.unsqueeze(-2), children], dim=-2)
         return PoseGeometry(joints=joints, bone_frames=frames.expand(batch + frames.shape[-3:]))
 
+    def marker_frames(self, geometry: PoseGeometry) -> torch.Tensor:
+        """(..., M, 3, 3) the frame carrying each marker's offset (identity on the root joint)."""
+        frames = geometry.bone_frames
+        eye = torch.eye(3, dtype=frames.dtype, device=frames.device).expand(frames.shape[:-3] + (1, 3, 3))
+        return torch.cat([eye, frames], dim=-3)[..., self._marker_bone_slot, :, :]
+
     def markers(self, geometry: PoseGeometry, offsets: torch.Tensor) -> torch.Tensor:
         """Marker positions ``X_j + C_b(j) v_m``.
 
@@ -140,11 +146,8 @@ class KinematicTree:
         torch.Tensor
             (..., M, 3) marker positions, mm.
         """
-        frames = geometry.bone_frames
-        eye = torch.eye(3, dtype=frames.dtype, device=frames.device).expand(frames.shape[:-3] + (1, 3, 3))
-        with_root = torch.cat([eye, frames], dim=-3)[..., self._marker_bone_slot, :, :]
         anchors = geometry.joints[..., self._marker_joint, :]
-        return anchors + (with_root @ offsets.unsqueeze(-1)).squeeze(-1)
+        return anchors + (self.marker_frames(geometry) @ offsets.unsqueeze(-1)).squeeze(-1)
 
 
 def forward_kinematics(skeleton: Skeleton, root_position: torch.Tensor, rotations: torch.Tensor,

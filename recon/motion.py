@@ -33,7 +33,7 @@ import torch
 from scipy.ndimage import gaussian_filter1d
 from scipy.spatial.transform import Rotation
 
-from recon.kinematics import KinematicTree
+from recon.kinematics import KinematicTree, PoseGeometry
 from recon.rotations import MIRROR_ROTATION_VECTOR
 from recon.skeleton import Skeleton
 
@@ -69,6 +69,14 @@ _NEUTRAL_DEG = {
 }
 _HEAD_ELEVATION_DEG = 11.0  # snout -> skull rises by this much in the neutral posture
 
+#: What a skeleton must have for this generator to animate it.
+REQUIRED_BONES: tuple[str, ...] = tuple(_NEUTRAL_DEG) + tuple(
+    f"{bone}_R" for bone in ("humerus", "radius", "metacarpal", "femur", "tibia", "metatarsus", "toe")
+) + ("head",)
+REQUIRED_LENGTH_GROUPS: tuple[str, ...] = ("head", "cervical", "thoracic", "lumbar", "sacrum", "humerus",
+                                           "radius", "femur", "tibia", "metatarsus")
+_REQUIRED_JOINTS = ("spine_002", "spine_004", "finger_002_L", "finger_002_R", "toe_002_L", "toe_002_R")
+
 
 @dataclass(frozen=True)
 class BehaviourParameters:
@@ -87,6 +95,18 @@ class BehaviourParameters:
         (0.50, 0.30, 0.0, 0.20),  # from pause
         (0.40, 0.20, 0.40, 0.0),  # from rear
     )
+
+
+def missing_for_motion(skeleton: Skeleton) -> list[str]:
+    """The bones, length groups and joints of the ACM rodent that ``skeleton`` lacks.
+
+    The generator animates exactly those; an empty list means it can animate ``skeleton``
+    (extra bones stay at rest, any marker set works).
+    """
+    missing = [b for b in REQUIRED_BONES if b not in skeleton.bone_names]
+    missing += [g for g in REQUIRED_LENGTH_GROUPS if g not in skeleton.length_groups]
+    missing += [j for j in _REQUIRED_JOINTS if j not in skeleton.joint_names]
+    return missing
 
 
 def behaviour_parameters(species: str, hind_limb_mm: float) -> BehaviourParameters:
@@ -250,7 +270,7 @@ def simulate_motion(skeleton: Skeleton, *, n_frames: int, rate_hz: float, specie
     """
     if n_frames < 1:
         raise ValueError("n_frames must be at least 1")
-    missing = [b for b in _NEUTRAL_DEG if b not in skeleton.bone_names]
+    missing = missing_for_motion(skeleton)
     if missing:
         raise ValueError(f"the motion generator needs the ACM rodent bones; {skeleton.name} lacks "
                          f"{', '.join(missing)}")
@@ -457,9 +477,9 @@ def marker_normals(skeleton: Skeleton, motion: SimulatedMotion) -> np.ndarray:
         (T, M, 3) unit vectors in the arena frame.
     """
     tree = KinematicTree(skeleton)
-    rest = tree.forward(torch.zeros(3, dtype=torch.float64),
-                        torch.zeros(skeleton.n_bones, 3, dtype=torch.float64),
-                        tree.bone_lengths(torch.as_tensor(motion.group_lengths, dtype=torch.float64)))
+    f64 = torch.float64
+    lengths = tree.bone_lengths(torch.as_tensor(motion.group_lengths, dtype=f64))
+    rest = tree.forward(torch.zeros(3, dtype=f64), torch.zeros(skeleton.n_bones, 3, dtype=f64), lengths)
     rest_x = rest.joints.numpy()[skeleton.marker_joint, 0]
     offsets = motion.marker_offsets
     norm = np.linalg.norm(offsets, axis=1)
@@ -467,8 +487,9 @@ def marker_normals(skeleton: Skeleton, motion: SimulatedMotion) -> np.ndarray:
     default = np.where(lateral[:, None] != 0, lateral[:, None] * np.array([1.0, 0.0, 0.0]),
                        np.array([0.0, 1.0, 0.0]))
     local = np.where(norm[:, None] > 1.0, offsets / np.maximum(norm, 1e-12)[:, None], default)
-    eye = np.broadcast_to(np.eye(3), (motion.n_frames, 1, 3, 3))
-    frames = np.concatenate([eye, motion.bone_frames], axis=1)[:, skeleton.marker_bone + 1]
+    geometry = PoseGeometry(joints=torch.as_tensor(motion.joints, dtype=f64),
+                            bone_frames=torch.as_tensor(motion.bone_frames, dtype=f64))
+    frames = tree.marker_frames(geometry).numpy()
     return np.einsum("tmij,mj->tmi", frames, local)
 
 

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from lab.errors import MissingDataError
 from lab.session import Session
 from recon.camera import Camera, CameraSet
 from recon.motion import BEHAVIOURS, PAWS, SimulatedMotion
@@ -46,11 +45,7 @@ def write_calibration(session: Session, name: str, cameras: CameraSet, *, source
 
 def read_calibration(session: Session, name: str | None = None) -> CameraSet:
     """The cameras of ``/calibration/<name>`` (the latest run when ``name`` is None)."""
-    name = name or session.latest_run("calibration")
-    base = f"/calibration/{name}"
-    if not session.has(base):
-        raise MissingDataError(f"{session.path}: no calibration run '{name}'; runs: "
-                               f"{', '.join(session.runs('calibration')) or 'none'}")
+    base = session.run_path("calibration", name)
     names = [str(n) for n in session.read_array(f"{base}/camera_names").data]
     K = session.read_array(f"{base}/K").data
     dist = session.read_array(f"{base}/distortion").data

@@ -46,7 +46,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from lab.errors import ConfigError, SkeletonDefinitionError
-from lab.rig import builtin_skeleton_names
+from lab.rig import Rig, builtin_skeleton_names
 from lab.validation import parse_toml_model
 from recon.rotations import MIRROR_ROTATION_VECTOR, rotation_matrix_from_rvec
 
@@ -490,8 +490,12 @@ def _build(spec: SkeletonFile, source: str, text: str) -> Skeleton:
         src = resolved(i)
         mirrored = b.mirror is not None
         if mirrored:
-            mirror_bone[i] = by_name[b.mirror]
-            mirror_bone[by_name[b.mirror]] = i
+            original = by_name[b.mirror]
+            if mirror_bone[original] != original:
+                raise fail(f"bones[{i}].mirror", f"'{b.mirror}' is already mirrored by "
+                           f"'{bones[mirror_bone[original]].name}'; a bone has one mirror image")
+            mirror_bone[i] = original
+            mirror_bone[original] = i
         assert src.length is not None and src.free is not None  # guaranteed by BoneSpec
         if src.length not in groups:
             groups.append(src.length)
@@ -524,6 +528,14 @@ def _build(spec: SkeletonFile, source: str, text: str) -> Skeleton:
     mirror_joint = np.arange(len(joint_names))
     for i in range(len(bones)):
         mirror_joint[i + 1] = mirror_bone[i] + 1
+    for i, b in enumerate(bones):
+        if b.mirror is not None:
+            original = bones[mirror_bone[i]]
+            expected = joint_names[mirror_joint[joint_of[original.parent]]]
+            if b.parent != expected:
+                raise fail(f"bones[{i}].parent", f"a mirror of '{original.name}' must start at the mirror "
+                           f"image of its parent joint '{original.parent}', i.e. at '{expected}', got "
+                           f"'{b.parent}'")
 
     # --- lengths ---
     typical = spec.lengths.typical_mm
@@ -576,8 +588,16 @@ def _build(spec: SkeletonFile, source: str, text: str) -> Skeleton:
             if src.mirror is not None:
                 raise fail(f"{where}.mirror", f"'{m.mirror}' is itself a mirror; mirror the original marker")
             sign = -1.0
-            mirror_marker[i] = marker_index[m.mirror]
-            mirror_marker[marker_index[m.mirror]] = i
+            original = marker_index[m.mirror]
+            if mirror_marker[original] != original:
+                raise fail(f"{where}.mirror", f"'{m.mirror}' is already mirrored by "
+                           f"'{markers[mirror_marker[original]].name}'; a marker has one mirror image")
+            expected = joint_names[mirror_joint[joint_of[src.joint]]] if src.joint in joint_of else src.joint
+            if m.joint != expected:
+                raise fail(f"{where}.joint", f"a mirror of marker '{src.name}' must sit on the mirror image "
+                           f"of its joint '{src.joint}', i.e. on '{expected}', got '{m.joint}'")
+            mirror_marker[i] = original
+            mirror_marker[original] = i
         src_where = f"markers[{marker_index[src.name]}]"
         assert src.offset is not None  # guaranteed by MarkerSpec
         for a in range(3):
@@ -678,3 +698,17 @@ def load_skeleton(name_or_path: str | Path) -> Skeleton:
                                       f"{', '.join(available)} (or give a path to a .toml definition)")
     text = resources.files(_BUILTIN_PACKAGE).joinpath(f"{text_name}.toml").read_text(encoding="utf-8")
     return Skeleton.from_toml(text, source=f"built-in skeleton '{text_name}'")
+
+
+def load_rig_skeleton(rig: Rig) -> Skeleton:
+    """The skeleton a rig's ``animal.skeleton`` names (built-in, or a file beside the rig).
+
+    Raises
+    ------
+    RigFileError
+        If the rig names a skeleton that does not exist.
+    SkeletonDefinitionError
+        If the definition is invalid.
+    """
+    where = rig.skeleton_path()
+    return load_skeleton(where[1] if isinstance(where, tuple) else where)

@@ -16,7 +16,7 @@ def demo(
         "demo-output"),
     rig: Annotated[Path, typer.Option("--rig", help="A simulated rig file.")] = Path("rigs/sim-4cam.toml"),
     frames: Annotated[int, typer.Option("--frames", "-n", min=1, help="Number of frames.")] = 1000,
-    seed: Annotated[int, typer.Option("--seed", help="Random seed.")] = 0,
+    seed: Annotated[int, typer.Option("--seed", min=0, help="Random seed.")] = 0,
 ) -> None:
     """Run kinelab end to end on the simulated rig and summarise what it produced.
 
@@ -24,11 +24,17 @@ def demo(
     OUT/session.h5 and check its parts against each other. Later stages (calibration,
     skeleton learning, reconstruction) join as they are built.
     """
+    from lab.errors import SessionError
     from lab.rig import load_rig
     from lab.session import Session
     from lab.workflows.simulation import SimulationSettings, check_simulated_session, simulate_session
 
-    out.mkdir(parents=True, exist_ok=True)
+    if out.exists() and not out.is_dir():
+        raise SessionError(f"--out {out}: expected a folder for the demo's session, got an existing file")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise SessionError(f"--out {out}: cannot create the folder: {exc.strerror or exc}") from None
     session_path = out / "session.h5"
     console = consoles.stdout()
     rig_file = load_rig(rig)

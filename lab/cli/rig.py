@@ -26,9 +26,18 @@ def check(
                                          show_default=False)],
 ) -> None:
     """Validate a rig file and print what it describes; every problem is listed on error."""
+    from recon.latent import PoseSpace
+    from recon.skeleton import load_rig_skeleton
+
     rig = load_rig(file)
-    skeleton = rig.skeleton_path()  # raises RigFileError when the skeleton cannot be found
-    _print_report(rig, skeleton)
+    where = rig.skeleton_path()  # raises RigFileError when the skeleton cannot be found
+    skeleton = load_rig_skeleton(rig)
+    skeleton.length_bounds(rig.animal.species, rig.animal.weight_g)  # the species must be covered
+    _print_report(rig, where)
+    consoles.stdout().print(
+        f"skeleton '{skeleton.name}': {skeleton.n_joints} joints, {skeleton.n_bones} bones, "
+        f"{skeleton.n_markers} markers, {PoseSpace.create(skeleton).n_state} pose components; "
+        f"{rig.animal.species} bone length boxes from the allometry", markup=False, highlight=False)
 
 
 def _print_report(rig: Rig, skeleton: tuple[str, str] | Path) -> None:

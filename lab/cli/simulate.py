@@ -16,7 +16,7 @@ def simulate(
     rig: Annotated[Path, typer.Option("--rig", help="A rig file whose cameras are simulated.")] = Path(
         "rigs/sim-4cam.toml"),
     frames: Annotated[int, typer.Option("--frames", "-n", min=1, help="Number of frames.")] = 1000,
-    seed: Annotated[int, typer.Option("--seed", help="Random seed; same seed, same session.")] = 0,
+    seed: Annotated[int, typer.Option("--seed", min=0, help="Random seed; same seed, same session.")] = 0,
     labels: Annotated[int, typer.Option("--labels", min=0,
                                         help="Frames to label like a human would (evenly spread).")] = 200,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing session file.")] = False,

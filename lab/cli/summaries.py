@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 from rich.console import Console
 
-from lab.workflows.simulation import ConsistencyCheck, SimulationSummary
+if TYPE_CHECKING:  # the workflows import torch; keep `lab --version` fast
+    from lab.workflows.simulation import ConsistencyCheck, SimulationSummary
 
 
 def _line(out: Console, text: str) -> None:

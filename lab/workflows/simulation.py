@@ -43,9 +43,10 @@ from lab.errors import ConfigError, SessionError
 from lab.rig import Rig
 from lab.session import Session
 from recon.camera import CameraSet, look_at, project
-from recon.motion import BEHAVIOURS, SimulatedMotion, facing_cosine, simulate_motion
+from recon.motion import (BEHAVIOURS, SimulatedMotion, facing_cosine, missing_for_motion,
+                          simulate_motion)
 from recon.session_io import write_calibration, write_ground_truth
-from recon.skeleton import Skeleton, load_skeleton
+from recon.skeleton import Skeleton, load_rig_skeleton
 
 log = logging.getLogger(__name__)
 
@@ -120,10 +121,20 @@ def cameras_from_rig(rig: Rig) -> CameraSet:
     return CameraSet.create(cameras)
 
 
-def skeleton_from_rig(rig: Rig) -> Skeleton:
-    """Load the skeleton definition a rig names (built-in or a file beside the rig)."""
-    where = rig.skeleton_path()
-    return load_skeleton(where[1] if isinstance(where, tuple) else where)
+def check_simulatable(skeleton: Skeleton, rig: Rig) -> None:
+    """Refuse a skeleton the motion generator cannot animate (it animates the ACM rodent's bones).
+
+    Raises
+    ------
+    ConfigError
+        Naming the rig's ``animal.skeleton`` and what is missing.
+    """
+    missing = missing_for_motion(skeleton)
+    if missing:
+        raise ConfigError(f"{rig.source}: animal.skeleton: the simulator animates the ACM rodent skeleton "
+                          f"(bones, length groups and joints of 'acm-rodent'); '{skeleton.name}' ({skeleton.source}) "
+                          f"lacks {', '.join(missing)}. Other skeletons work for reconstruction, not for "
+                          "simulation.")
 
 
 def _true_projections(motion: SimulatedMotion, cameras: CameraSet) -> tuple[np.ndarray, np.ndarray]:
@@ -162,6 +173,9 @@ def simulate_session(rig: Rig, out: str | os.PathLike[str], settings: Simulation
     out = Path(out)
     if settings.frames < 1:
         raise ConfigError(f"simulation: --frames must be at least 1, got {settings.frames}")
+    if out.is_dir():
+        raise SessionError(f"cannot write the session to '{out}': it is a folder; give a file name "
+                           "such as session.h5")
     if out.exists() and not overwrite:
         raise SessionError(f"session file '{out}' already exists; pass --overwrite to replace it")
     if not out.parent.is_dir():
@@ -169,7 +183,8 @@ def simulate_session(rig: Rig, out: str | os.PathLike[str], settings: Simulation
     if rig.toml_text is None:
         raise ConfigError(f"{rig.source}: the rig's text is needed to record it in the session")
     cameras = cameras_from_rig(rig)
-    skeleton = skeleton_from_rig(rig)
+    skeleton = load_rig_skeleton(rig)
+    check_simulatable(skeleton, rig)
     arena = (rig.arena.length_mm, rig.arena.width_mm) if rig.arena else (1050.0, 800.0)
     rate = rig.sync.frame_rate_hz
     species, weight = rig.animal.species, rig.animal.weight_g
@@ -217,7 +232,7 @@ def simulate_session(rig: Rig, out: str | os.PathLike[str], settings: Simulation
                         "serial": cam.id or f"sim-{cam.name}", "model": cam.model or "simulated",
                         "width": cam.width, "height": cam.height, "pixel_format": cam.pixel_format,
                         "exposure_us": cam.exposure_us, "video_file": "", "video_sha256": "",
-                        "codec": "none", "dropped_frames": int(settings.frames - len(records[cam.name]["frame_id"]))})
+                        "codec": "none", "dropped_frames": int(settings.frames - len(records[cam.name]))})
                 step.add_output(write_calibration(session, TRUTH_CALIBRATION, cameras,
                                                   source="simulation (exact cameras)"))
                 step.add_output(write_detections(session, RUN_NAME, detections))

@@ -37,7 +37,9 @@ def test_clock_drift_and_jitter_are_what_was_asked() -> None:
     residual = noisy - exact + 123
     assert residual.std() == pytest.approx(2000.0, rel=0.02)
     pairs = SimTrigger(rate_hz=200.0).clock_map(master, SimClock(offset_ns=10**10, drift_ppm=-5.0))
-    assert pairs.shape == (600, 2)  # one pair per second
+    assert pairs.shape == (601, 2)  # one pair per second, and one at the last trigger
+    short = SimTrigger(rate_hz=200.0).clock_map(master[:50], SimClock())
+    assert short.shape == (2, 2)  # a 0.25 s recording still has two pairs to fit a clock mapping
     slope = np.polyfit(pairs[:, 0] - pairs[0, 0], pairs[:, 1] - pairs[0, 1], 1)[0]
     assert (slope - 1) * 1e6 == pytest.approx(-5.0, abs=1e-3)
 
@@ -45,12 +47,12 @@ def test_clock_drift_and_jitter_are_what_was_asked() -> None:
 def test_dropped_frames_leave_gaps_in_ids_and_trigger_indices() -> None:
     camera = SimCamera("cam0", drop_probability=0.02, seed=3)
     record = camera.acquire(SimTrigger(100.0).trigger_times(20_000))
-    kept = len(record["frame_id"])
+    kept = len(record)
     assert 20_000 * 0.975 < kept < 20_000 * 0.985
-    gaps = np.diff(record["trigger_index"]) - 1
+    gaps = np.diff(record.trigger_index) - 1
     assert gaps.sum() == 20_000 - kept
     # the hardware counter advanced for the lost frames too, so the id gaps say the same
-    id_steps = (np.diff(record["frame_id"]) % 65535)
+    id_steps = (np.diff(record.frame_id) % 65535)
     np.testing.assert_array_equal(id_steps - 1, gaps)
 
 
@@ -63,13 +65,14 @@ def test_protocol_lifecycle_and_streaming_matches_batch() -> None:
     camera.configure(CameraSettings(1280, 1024, "Mono8", 2000.0, 0.0, "Line0"))
     assert camera.grab(0.0) is None
     camera.start()
-    triggers = SimTrigger(100.0).trigger_times(50)
-    camera.feed_triggers(triggers)
-    frames = [camera.grab(0.0) for _ in range(50)]
+    triggers = SimTrigger(100.0).trigger_times(10_000)
+    for block in np.split(triggers, [25, 50, 4100, 9000]):  # blocks of any size, across draw blocks
+        camera.feed_triggers(block)
+    frames = [camera.grab(0.0) for _ in range(10_000)]
     assert camera.grab(0.0) is None
     batch = SimCamera("cam1", clock=SimClock(drift_ppm=10.0, jitter_ns=500.0), seed=7).acquire(triggers)
-    np.testing.assert_array_equal([f.frame_id for f in frames], batch["frame_id"])
-    np.testing.assert_array_equal([f.camera_timestamp_ns for f in frames], batch["timestamp_ns"])
+    np.testing.assert_array_equal([f.frame_id for f in frames], batch.frame_id)
+    np.testing.assert_array_equal([f.camera_timestamp_ns for f in frames], batch.timestamp_ns)
     host = [f.host_monotonic_ns for f in frames]
     assert host == sorted(host)
     camera.stop()

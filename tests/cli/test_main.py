@@ -83,3 +83,10 @@ def test_importing_kinelab_configures_no_logging() -> None:
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == "0"
+
+
+def test_the_cli_starts_without_importing_torch() -> None:
+    code = "import sys, lab.cli.main; print('torch' in sys.modules)"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "False"  # `lab --version`, `lab rig check` start fast

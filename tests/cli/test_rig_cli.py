@@ -2,12 +2,10 @@
 
 from __future__ import annotations
 
-import uuid
 from pathlib import Path
 
 import pytest
 
-import lab.rig as rigmod
 from lab.cli.main import run
 
 REPO = Path(__file__).resolve().parents[2]
@@ -15,24 +13,11 @@ SIM_RIG = REPO / "rigs" / "sim-4cam.toml"
 Capsys = pytest.CaptureFixture[str]
 
 
-@pytest.fixture
-def skeleton_package(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
-    """A temporary package standing in for recon.skeletons, so these tests do not depend on it."""
-    name = f"kinelab_test_skeletons_{uuid.uuid4().hex}"
-    pkg = tmp_path / "pkgroot" / name
-    pkg.mkdir(parents=True)
-    (pkg / "__init__.py").write_text("")
-    (pkg / "acm-rodent.toml").write_text("# stand-in\n")
-    monkeypatch.syspath_prepend(str(tmp_path / "pkgroot"))
-    monkeypatch.setattr(rigmod, "_SKELETON_PACKAGE", name)
-    return pkg
-
-
 def _flat(text: str) -> str:
     return " ".join(text.split())  # rich may wrap long lines
 
 
-def test_check_sim_rig_prints_report(skeleton_package: Path, capsys: Capsys) -> None:
+def test_check_sim_rig_prints_report(capsys: Capsys) -> None:
     code = run(["rig", "check", str(SIM_RIG)])
     out, err = capsys.readouterr()
     assert code == 0, err
@@ -46,12 +31,14 @@ def test_check_sim_rig_prints_report(skeleton_package: Path, capsys: Capsys) -> 
     assert "storage: ., video raw, queue 256 frames" in flat
     assert "calibration board: charuco 5x7 squares of 40 mm, markers 30 mm, DICT_4X4_50" in flat
     assert "animal: rat, 300 g, skeleton built-in 'acm-rodent'" in flat
+    assert ("skeleton 'acm-rodent': 29 joints, 28 bones, 43 markers, 50 pose components; "
+            "rat bone length boxes from the allometry") in flat
     assert "arena: 1050 x 800 mm, walls 500 mm" in flat
     assert "data rate: 524.3 MB/s (4 cameras at 100 Hz)" in flat
     assert "error" not in err
 
 
-def test_check_acm_rig(skeleton_package: Path, capsys: Capsys) -> None:
+def test_check_acm_rig(capsys: Capsys) -> None:
     code = run(["rig", "check", str(REPO / "rigs" / "acm-table-2021.toml")])
     out, err = capsys.readouterr()
     assert code == 0, err
@@ -64,12 +51,36 @@ def test_check_acm_rig(skeleton_package: Path, capsys: Capsys) -> None:
 def test_check_shows_resolved_skeleton_file(tmp_path: Path, capsys: Capsys) -> None:
     text = SIM_RIG.read_text().replace(
         'skeleton = "acm-rodent"', 'skeleton = "my-skeleton.toml"')
-    (tmp_path / "my-skeleton.toml").write_text("# skeleton\n")
+    builtin = REPO / "recon" / "skeletons" / "acm-rodent.toml"
+    (tmp_path / "my-skeleton.toml").write_text(builtin.read_text().replace('"acm-rodent"', '"my-rat"'))
     rig_path = tmp_path / "rig.toml"
     rig_path.write_text(text)
     assert run(["rig", "check", str(rig_path)]) == 0
     out = _flat(capsys.readouterr().out)
     assert f"skeleton {(tmp_path / 'my-skeleton.toml').resolve()}" in out
+    assert "skeleton 'my-rat': 29 joints" in out
+
+
+def test_check_validates_the_skeleton_file_too(tmp_path: Path, capsys: Capsys) -> None:
+    text = SIM_RIG.read_text().replace('skeleton = "acm-rodent"', 'skeleton = "broken.toml"')
+    (tmp_path / "broken.toml").write_text("[skeleton]\nname = 'x'\nroot = 'a'\n")
+    rig_path = tmp_path / "rig.toml"
+    rig_path.write_text(text)
+    assert run(["rig", "check", str(rig_path)]) == 3
+    out, err = capsys.readouterr()
+    assert out == ""
+    assert f"{(tmp_path / 'broken.toml').resolve()}: bones: required array of tables [[bones]] is missing" in _flat(err)
+
+
+def test_check_species_the_skeleton_does_not_cover(tmp_path: Path, capsys: Capsys) -> None:
+    builtin = REPO / "recon" / "skeletons" / "acm-rodent.toml"
+    ratless = builtin.read_text().replace('species = ["rat", "mouse"]', 'species = ["mouse"]')
+    ratless = ratless[:ratless.index("# Rat: linear")] + ratless[ratless.index("# Mouse: adult"):]
+    (tmp_path / "mouse-only.toml").write_text(ratless)
+    rig_path = tmp_path / "rig.toml"
+    rig_path.write_text(SIM_RIG.read_text().replace('skeleton = "acm-rodent"', 'skeleton = "mouse-only.toml"'))
+    assert run(["rig", "check", str(rig_path)]) == 3
+    assert "no data for species 'rat'" in _flat(capsys.readouterr().err)
 
 
 def test_check_bad_file_exits_3_without_traceback(tmp_path: Path, capsys: Capsys) -> None:
@@ -112,8 +123,7 @@ def test_check_missing_file_and_malformed_toml(tmp_path: Path, capsys: Capsys) -
     assert "Traceback" not in err
 
 
-def test_check_unknown_builtin_skeleton_exits_3(
-        tmp_path: Path, skeleton_package: Path, capsys: Capsys) -> None:
+def test_check_unknown_builtin_skeleton_exits_3(tmp_path: Path, capsys: Capsys) -> None:
     text = SIM_RIG.read_text().replace('"acm-rodent"', '"acm-rat"')
     bad = tmp_path / "skel.toml"
     bad.write_text(text)

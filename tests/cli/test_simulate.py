@@ -172,3 +172,38 @@ def test_bad_rig_or_skeleton_writes_nothing(tmp_path: Path, capsys: pytest.Captu
         assert fragment in err
     assert "Traceback" not in err
     assert list(out.iterdir()) == []
+
+
+def test_user_mistakes_on_the_command_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert run(["simulate", "--rig", str(SIM_RIG), "--seed", "-1", "--out", str(tmp_path / "s.h5")]) == 2
+    assert run(["simulate", "--rig", str(SIM_RIG), "--out", str(tmp_path), "--overwrite"]) == 4
+    assert "it is a folder" in capsys.readouterr().err
+    a_file = tmp_path / "notes.txt"
+    a_file.write_text("keep me")
+    assert run(["demo", "--out", str(a_file)]) == 4
+    err = capsys.readouterr().err
+    assert "expected a folder" in err and "Traceback" not in err
+    assert a_file.read_text() == "keep me"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]
+
+
+def test_a_skeleton_the_simulator_cannot_animate(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    builtin = ROOT / "recon" / "skeletons" / "acm-rodent.toml"
+    # a valid skeleton without tails: fine for reconstruction, not animatable by the simulator
+    text = builtin.read_text()
+    start = text.index('[[bones]]\nname = "tail_1"')
+    end = text.index('[[bones]]\nname = "metacarpal_L"')
+    text = text[:start] + text[end:]
+    for i in range(1, 6):
+        text = text.replace(f"tail_{i} = ", f"unused_{i} = ")
+    markers = text.index('[[markers]]\nname = "tail_001"')
+    text = text[:markers] + "\n"  # drop the tail markers too (the last ones in the file)
+    text = text.replace(", unused_1 = 7.3, unused_2 = 18.2, unused_3 = 16.7, unused_4 = 16.6, unused_5 = 7.2", "")
+    (tmp_path / "tailless.toml").write_text(text)
+    rig = tmp_path / "rig.toml"
+    rig.write_text(SIM_RIG.read_text().replace('skeleton = "acm-rodent"', 'skeleton = "tailless.toml"'))
+    out = tmp_path / "s.h5"
+    assert run(["simulate", "--rig", str(rig), "-n", "20", "--out", str(out)]) == 3
+    err = capsys.readouterr().err
+    assert f"{rig}: animal.skeleton" in err and "tail_1" in err and "Traceback" not in err
+    assert not out.exists()

@@ -88,3 +88,9 @@ def test_observation_types_reject_bad_input() -> None:
     assert det.valid().all() and not det.valid(threshold=0.99).any()
     with pytest.raises(InputDataError, match=r"confidence: expected finite values in \[0, 1\]"):
         MarkerDetections.create([0, 1, 2], uv, conf * 2, ["a", "b"], ["m1", "m2", "m3", "m4"], "sim")
+    gone = uv.copy()
+    gone[1, 0, 2] = np.nan
+    nan_conf = conf.copy()
+    nan_conf[1, 0, 2] = np.nan
+    det = MarkerDetections.create([0, 1, 2], gone, nan_conf, ["a", "b"], ["m1", "m2", "m3", "m4"], "sim")
+    assert det.confidence[1, 0, 2] == 0.0 and not det.valid()[1, 0, 2] and det.valid().sum() == 23

@@ -588,3 +588,14 @@ def test_dictionary_table_and_marker_count_match_opencv() -> None:
                                      board.marker_mm,
                                      cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50))
     assert len(charuco.getIds()) == board.n_markers
+
+
+@pytest.mark.parametrize("name", ["cam/0", ".hidden", "cam 0", ""])
+def test_camera_names_must_be_safe_group_names(tmp_path: Path, name: str) -> None:
+    text = (Path(__file__).resolve().parents[2] / "rigs" / "sim-4cam.toml").read_text()
+    path = tmp_path / "names.toml"
+    path.write_text(text.replace('name = "cam0"', f'name = "{name}"', 1))
+    with pytest.raises(RigFileError) as info:
+        load_rig(path)
+    message = str(info.value)
+    assert f"{path}: cameras[0].name: expected" in message

@@ -285,6 +285,14 @@ BAD_DEFINITIONS = [
     ("allometry for unknown group", _edited("leg = { mean_mm", "arm = { mean_mm"),
      ["allometry.gerbil.arm", "unknown length group"]),
     ("missing length", _edited('length = "back"\n', ""), ["bones[1]", "expected length"]),
+    ("mirror starting elsewhere", _edited('parent = "rump"\nchild = "foot_R"', 'parent = "neck"\nchild = "foot_R"'),
+     ["bones[3].parent", "mirror image of its parent joint 'rump'"]),
+    ("bone mirrored twice", GERBIL.replace('[lengths]', '[[bones]]\nname = "leg_X"\nparent = "rump"\n'
+                                            'child = "foot_X"\nmirror = "leg_L"\n\n[lengths]'),
+     ["bones[4].mirror", "already mirrored by 'leg_R'"]),
+    ("marker mirror on the wrong joint", _edited('joint = "foot_R"\nmirror = "foot_L"',
+                                                 'joint = "rump"\nmirror = "foot_L"'),
+     ["markers[2].joint", "on 'foot_R'"]),
 ]
 
 
