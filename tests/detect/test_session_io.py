@@ -42,3 +42,15 @@ def test_missing_runs(tmp_path: Path) -> None:
             read_labels(session)
         with pytest.raises(MissingDataError, match="no detection run 'dlc'"):
             read_detections(session, "dlc")
+
+
+def test_the_golden_schema_file_reads_as_labels() -> None:
+    """The documented layout of a labels run (written with raw h5py) is what read_labels reads."""
+    golden = Path(__file__).resolve().parents[1] / "fixtures" / "session-schema-1.0.0.h5"
+    with Session.open(golden) as session:
+        labels = read_labels(session)
+    assert labels.camera_names == ("cam0", "cam1")
+    assert labels.marker_names == ("snout", "ear_L", "ear_R", "tail_base")
+    assert labels.frames.tolist() == [0, 5, 10]
+    np.testing.assert_array_equal(labels.uv[1, 1, 3], [111.75, 211.75])  # u = 100 + 10 f + c + m / 4
+    assert labels.n_labels == 3 * 2 * 4 - 1 - 4
