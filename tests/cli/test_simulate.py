@@ -156,6 +156,8 @@ def test_demo_prints_a_summary(tmp_path: Path, capsys: pytest.CaptureFixture[str
     (lambda t: t.replace("frame_rate_hz = 100", "frame_rate_hz = \"fast\""),
      ["sync.frame_rate_hz", "expected a number", "'fast'"]),
     (lambda t: t.replace("[animal]", "[animal\n"), ["invalid TOML at line"]),
+    (lambda t: t.replace("weight_g = 300", "weight = 300"),
+     ["animal.weight: unknown key", "did you mean 'weight_g'", "animal.weight_g: required key is missing"]),
     (lambda t: t.replace('skeleton = "acm-rodent"', 'skeleton = "broken.toml"'),
      ["broken.toml", "bones[0]"]),
 ])
