@@ -15,7 +15,8 @@ def demo(
     out: Annotated[Path, typer.Option("--out", "-o", help="Folder for the demo's session file.")] = Path(
         "demo-output"),
     rig: Annotated[Path, typer.Option("--rig", help="A simulated rig file.")] = Path("rigs/sim-4cam.toml"),
-    frames: Annotated[int, typer.Option("--frames", "-n", min=1, help="Number of frames.")] = 1000,
+    frames: Annotated[int, typer.Option("--frames", "-n", min=1,
+                                        help="Number of frames (2000 = 20 s at 100 Hz).")] = 2000,
     seed: Annotated[int, typer.Option("--seed", min=0, help="Random seed.")] = 0,
 ) -> None:
     """Run kinelab end to end on the simulated rig and summarise what it produced.
