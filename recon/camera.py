@@ -575,6 +575,48 @@ def project_torch(points_mm: torch.Tensor,
     return TorchProjection(uv, depth)
 
 
+def project_with_jacobian_torch(points_mm: torch.Tensor, cameras: CameraSet | CameraTensors
+                                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Project world points into all cameras, with the analytic Jacobian d uv / d X.
+
+    Parameters
+    ----------
+    points_mm
+        World points, shape ``(..., xyz)``, mm.
+    cameras
+        The cameras (fixed: no derivatives with respect to them).
+
+    Returns
+    -------
+    uv_px : torch.Tensor
+        ``(..., camera, xy)`` px, NaN behind a camera (as :func:`project_torch`).
+    jacobian : torch.Tensor
+        ``(..., camera, xy, xyz)`` px per mm, 0 behind a camera.
+    depth_mm : torch.Tensor
+        ``(..., camera)`` camera-frame Z, mm.
+    """
+    parameters = _tensors_for(cameras, points_mm)
+    camera_frame = torch.einsum("cij,...j->...ci", parameters.rotation, points_mm) \
+        + parameters.translation_mm
+    depth = camera_frame[..., 2]
+    in_front = depth > 0
+    safe_depth = torch.where(in_front, depth, torch.ones_like(depth))
+    normalised = camera_frame[..., :2] / safe_depth[..., None]
+    distorted = distort_normalised_torch(normalised, parameters.distortion)
+    uv = distorted * parameters.focal_px + parameters.principal_point_px
+    uv = torch.where(in_front[..., None], uv, torch.full_like(uv, float("nan")))
+    # d x_n / d X_c = [[1/Z, 0, -x/Z], [0, 1/Z, -y/Z]]
+    inv = 1.0 / safe_depth
+    zero = torch.zeros_like(inv)
+    dn_dc = torch.stack([torch.stack([inv, zero, -normalised[..., 0] * inv], -1),
+                         torch.stack([zero, inv, -normalised[..., 1] * inv], -1)], -2)
+    a, b, d = _distortion_jacobian(normalised, parameters.distortion)
+    dd_dn = torch.stack([torch.stack([a, b], -1), torch.stack([b, d], -1)], -2)
+    jac = parameters.focal_px[..., :, None] * (dd_dn @ dn_dc) @ parameters.rotation
+    jac = torch.where(in_front[..., None, None], jac, torch.zeros_like(jac))
+    return uv, jac, depth
+
+
 def _float_array(values: ArrayLike, field_name: str, trailing_axes: dict[str, int]) -> np.ndarray:
     """``values`` as float64 whose last axes have the given lengths, else InputDataError."""
     shape = tuple(trailing_axes.values())

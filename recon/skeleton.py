@@ -224,6 +224,9 @@ class Skeleton:
         (M,) weight above which the heavy bounds apply, ``inf`` when never.
     mirror_bone, mirror_joint, mirror_marker
         Index of each element's mirror image (itself for central elements).
+    marker_is_mirror
+        (M,) True for markers defined as the mirror image of another (their offsets are
+        not free: they follow the original's, x negated).
     marker_aliases
         Alias -> marker name.
     typical_mm, reference_weight_g
@@ -256,6 +259,7 @@ class Skeleton:
     mirror_bone: np.ndarray
     mirror_joint: np.ndarray
     mirror_marker: np.ndarray
+    marker_is_mirror: np.ndarray
     marker_aliases: dict[str, str]
     typical_mm: np.ndarray
     reference_weight_g: float
@@ -645,6 +649,7 @@ def _build(spec: SkeletonFile, source: str, text: str) -> Skeleton:
         mirror_bone=mirror_bone,
         mirror_joint=mirror_joint,
         mirror_marker=mirror_marker,
+        marker_is_mirror=np.array([m.mirror is not None for m in markers], dtype=bool),
         marker_aliases=aliases,
         typical_mm=np.array([typical[g] for g in groups]),
         reference_weight_g=spec.lengths.reference_weight_g,
@@ -657,7 +662,8 @@ def _build(spec: SkeletonFile, source: str, text: str) -> Skeleton:
                 skeleton.bone_length_group, skeleton.rest_rotation, skeleton.free, skeleton.limits,
                 skeleton.marker_joint, skeleton.marker_bone, skeleton.marker_offset_bounds,
                 skeleton.marker_offset_bounds_heavy, skeleton.marker_heavy_weight_g,
-                skeleton.mirror_bone, skeleton.mirror_joint, skeleton.mirror_marker, skeleton.typical_mm):
+                skeleton.mirror_bone, skeleton.mirror_joint, skeleton.mirror_marker,
+                skeleton.marker_is_mirror, skeleton.typical_mm):
         arr.setflags(write=False)
     log.debug("skeleton %s: %d joints, %d bones, %d free components, %d markers", skeleton.name,
               skeleton.n_joints, skeleton.n_bones, skeleton.n_free, skeleton.n_markers)

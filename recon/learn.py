@@ -1,0 +1,429 @@
+"""Learning the individual animal: bone lengths, marker offsets and one pose per labelled frame.
+
+acm-model.md section 5. The unknowns are the skeleton's length groups (left and right share
+one), the free components of the marker offsets (right markers mirror the left ones), and
+the root position and free joint rotations of every labelled frame. The objective is the mean
+squared pixel distance between the labels and the projected markers over every labelled
+(frame, camera, marker); it is minimised with L-BFGS-B inside box constraints (allometric
+length boxes, marker offset boxes, joint angle limits) with exact float64 gradients from
+torch autograd. Variables are normalised for the optimiser: lengths and offsets by 10 mm,
+the root by 500 mm, rotations by pi/2.
+
+The fit runs in three stages on one objective:
+
+1. the poses alone on a typical, well-proportioned skeleton, starting from each frame's own
+   labels (:mod:`recon.initialise`), by bounded Levenberg-Marquardt;
+2. everything together by bounded Levenberg-Marquardt with the Schur complement
+   (:mod:`recon.gauss_newton`, analytic Jacobians) - a few dozen iterations where first-order
+   methods need thousands;
+3. L-BFGS-B from there with the reference's settings, which certifies the box-constrained
+   minimum (it stops after a few iterations when stage 2 has converged).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.optimize
+import torch
+from threadpoolctl import threadpool_limits
+
+from lab.errors import InputDataError, NumericalError
+from recon.camera import CameraSet, project_torch
+from recon.gauss_newton import ReprojectionProblem, Scales, levenberg_marquardt
+from recon.initialise import initial_poses
+from recon.kinematics import KinematicTree
+from recon.skeleton import Skeleton
+
+log = logging.getLogger(__name__)
+
+LENGTH_SCALE_MM = 10.0
+ROOT_SCALE_MM = 500.0
+ROTATION_SCALE = math.pi / 2
+F64 = torch.float64
+
+#: progress(stage, iteration, mean squared error in px^2)
+Progress = Callable[[str, int, float], None]
+
+
+@dataclass(frozen=True)
+class LearningOptions:
+    """Optimiser settings (the defaults are the reference implementation's, acm-model.md 5).
+
+    Attributes
+    ----------
+    ftol, gtol, maxls
+        L-BFGS-B's settings, the reference's: ftol 2^-23, gtol 0, 200 line-search steps.
+    maxcor
+        L-BFGS-B's number of corrections. The reference used 100; with ~10^4 variables
+        L-BFGS-B's own bookkeeping then costs ~0.1 s per iteration, more than the objective,
+        so the default is 20 (the preconditioning below keeps the iteration count low).
+    precondition
+        Rescale every variable by the norm of its Jacobian column at the start of each stage
+        (Jacobi preconditioning), so that a unit step moves the projections about equally
+        for every variable; the minimum is the same, it is reached in far fewer iterations.
+    max_iterations
+        Iteration cap of the final L-BFGS-B stage.
+    pose_iterations, joint_iterations
+        Iteration caps of the Levenberg-Marquardt stages (poses alone, then everything).
+    """
+
+    ftol: float = 2.0 ** -23
+    gtol: float = 0.0
+    maxcor: int = 20
+    maxls: int = 200
+    precondition: bool = True
+    max_iterations: int = 5000
+    pose_iterations: int = 30
+    joint_iterations: int = 100
+
+
+@dataclass(frozen=True)
+class ResidualStatistics:
+    """Reprojection errors of a set of points, px."""
+
+    count: int
+    mean: float
+    median: float
+    rmse: float
+    p95: float
+
+    @classmethod
+    def of(cls, errors: np.ndarray) -> "ResidualStatistics":
+        """Statistics of the finite entries of ``errors`` (NaN entries are ignored)."""
+        e = np.asarray(errors, dtype=float)
+        e = e[np.isfinite(e)]
+        if e.size == 0:
+            return cls(0, math.nan, math.nan, math.nan, math.nan)
+        return cls(int(e.size), float(e.mean()), float(np.median(e)), float(np.sqrt(np.mean(e ** 2))),
+                   float(np.percentile(e, 95)))
+
+
+@dataclass(frozen=True, eq=False)
+class LearnedSkeleton:
+    """The individual animal learned from labelled frames.
+
+    Attributes
+    ----------
+    group_lengths
+        (G,) mm, one length per length group of the skeleton.
+    length_bounds
+        (G, 2) mm, the boxes used.
+    marker_offsets
+        (M, 3) mm, in each marker's bone frame.
+    offset_bounds
+        (M, 3, 2) mm, the boxes used.
+    frames
+        (F,) the labelled frames.
+    root_position, rotations
+        (F, 3) mm and (F, B, 3) rad: the fitted pose of each labelled frame.
+    errors
+        (F, C, M) px reprojection error of each label, NaN where unlabelled.
+    camera_names
+        (C,) the cameras of ``errors``.
+    iterations, evaluations
+        L-BFGS-B iterations and objective evaluations, both stages together.
+    wall_time_s
+        Time of the whole fit, s.
+    converged, message
+        Whether the joint fit stopped on its tolerance (not the iteration cap), and why.
+    history
+        (K,) objective (mean squared error, px^2) after each iteration.
+    """
+
+    group_lengths: np.ndarray
+    length_bounds: np.ndarray
+    marker_offsets: np.ndarray
+    offset_bounds: np.ndarray
+    frames: np.ndarray
+    root_position: np.ndarray
+    rotations: np.ndarray
+    errors: np.ndarray
+    camera_names: tuple[str, ...]
+    iterations: int
+    evaluations: int
+    wall_time_s: float
+    converged: bool
+    message: str
+    history: np.ndarray
+
+    def length_binding(self, tolerance_mm: float = 1e-3) -> np.ndarray:
+        """(G,) int: -1 where a length sits on its lower bound, +1 on its upper, 0 inside."""
+        lo, hi = self.length_bounds[:, 0], self.length_bounds[:, 1]
+        at_hi = np.isfinite(hi) & (self.group_lengths >= hi - tolerance_mm)
+        at_lo = (self.group_lengths <= lo + tolerance_mm) & (lo > 0) | (self.group_lengths <= tolerance_mm)
+        return np.where(at_hi, 1, np.where(at_lo, -1, 0))
+
+    def offset_binding(self, tolerance_mm: float = 1e-3) -> np.ndarray:
+        """(M, 3) int: -1/+1 where a FREE offset component sits on a bound, 0 otherwise."""
+        lo, hi = self.offset_bounds[..., 0], self.offset_bounds[..., 1]
+        free = hi > lo
+        at_hi = free & np.isfinite(hi) & (self.marker_offsets >= hi - tolerance_mm)
+        at_lo = free & np.isfinite(lo) & (self.marker_offsets <= lo + tolerance_mm)
+        return np.where(at_hi, 1, np.where(at_lo, -1, 0))
+
+    @property
+    def overall(self) -> ResidualStatistics:
+        """Errors of all labels."""
+        return ResidualStatistics.of(self.errors)
+
+    def per_camera(self) -> list[ResidualStatistics]:
+        """Errors per camera, in ``camera_names`` order."""
+        return [ResidualStatistics.of(self.errors[:, c]) for c in range(self.errors.shape[1])]
+
+    def per_marker(self) -> list[ResidualStatistics]:
+        """Errors per marker, in the skeleton's marker order."""
+        return [ResidualStatistics.of(self.errors[:, :, m]) for m in range(self.errors.shape[2])]
+
+
+class _Layout:
+    """The optimiser's variable vector: [lengths (G), free offsets (K), poses (F x P)], normalised."""
+
+    def __init__(self, skeleton: Skeleton, n_frames: int, offset_bounds: np.ndarray) -> None:
+        self.G = skeleton.n_length_groups
+        M = skeleton.n_markers
+        self.free_rotation = np.flatnonzero(skeleton.free.reshape(-1))
+        self.P = 3 + len(self.free_rotation)
+        self.F = n_frames
+        # offsets = A @ v + b (mm): free components of original markers are variables;
+        # mirrored markers follow them with x negated; fixed components are constants
+        columns: list[tuple[int, int]] = []
+        for m in range(M):
+            if skeleton.marker_is_mirror[m]:
+                continue
+            for a in range(3):
+                if offset_bounds[m, a, 1] > offset_bounds[m, a, 0]:
+                    columns.append((m, a))
+        self.K = len(columns)
+        A = np.zeros((M * 3, self.K))
+        b = np.where(offset_bounds[..., 0] == offset_bounds[..., 1], offset_bounds[..., 0], 0.0).reshape(-1)
+        for k, (m, a) in enumerate(columns):
+            A[m * 3 + a, k] = LENGTH_SCALE_MM
+            partner = skeleton.mirror_marker[m]
+            if partner != m:
+                A[partner * 3 + a, k] = -LENGTH_SCALE_MM if a == 0 else LENGTH_SCALE_MM
+        self.offset_columns = columns
+        self.A = A
+        self.b = b
+        self.size = self.G + self.K + self.F * self.P
+
+    def split(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        G, K = self.G, self.K
+        return x[:G], x[G:G + K], x[G + K:].reshape(self.F, self.P)
+
+
+def _bounds(layout: _Layout, skeleton: Skeleton, length_bounds: np.ndarray,
+            offset_bounds: np.ndarray) -> list[tuple[float | None, float | None]]:
+    def scaled(value: float, scale: float) -> float | None:
+        return None if not np.isfinite(value) else float(value / scale)
+
+    bounds: list[tuple[float | None, float | None]] = []
+    for lo, hi in length_bounds:
+        bounds.append((scaled(max(lo, 0.0), LENGTH_SCALE_MM), scaled(hi, LENGTH_SCALE_MM)))
+    for m, a in layout.offset_columns:
+        lo, hi = offset_bounds[m, a]
+        bounds.append((scaled(lo, LENGTH_SCALE_MM), scaled(hi, LENGTH_SCALE_MM)))
+    limits = skeleton.limits.reshape(-1, 2)[layout.free_rotation]
+    pose = [(None, None)] * 3 + [(scaled(lo, ROTATION_SCALE), scaled(hi, ROTATION_SCALE)) for lo, hi in limits]
+    return bounds + pose * layout.F
+
+
+class _Objective:
+    """Mean squared reprojection error and its exact gradient, in float64 torch."""
+
+    def __init__(self, skeleton: Skeleton, cameras: CameraSet, uv: np.ndarray, layout: _Layout) -> None:
+        self.tree = KinematicTree(skeleton)
+        self.cameras = cameras.to_torch(F64)
+        self.layout = layout
+        observed = torch.tensor(np.swapaxes(uv, 1, 2), dtype=F64)  # (F, M, C, 2)
+        self.mask = torch.isfinite(observed[..., 0])
+        self.observed = torch.nan_to_num(observed)
+        self.count = int(self.mask.sum())
+        self.A = torch.as_tensor(layout.A, dtype=F64)
+        self.b = torch.as_tensor(layout.b, dtype=F64)
+        self.free = torch.as_tensor(layout.free_rotation)
+        self.n_bones = skeleton.n_bones
+        self.evaluations = 0
+
+    def geometry(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(group lengths mm, offsets mm, root mm, rotations rad) from the normalised vector."""
+        lengths, free_offsets, poses = self.layout.split(x)
+        offsets = (self.A @ free_offsets + self.b).reshape(-1, 3)
+        root = poses[:, :3] * ROOT_SCALE_MM
+        flat = torch.zeros(poses.shape[0], self.n_bones * 3, dtype=F64)
+        flat = flat.index_copy(1, self.free, poses[:, 3:] * ROTATION_SCALE)
+        return lengths * LENGTH_SCALE_MM, offsets, root, flat.reshape(-1, self.n_bones, 3)
+
+    def squared_errors(self, x: torch.Tensor) -> torch.Tensor:
+        """(F, M, C) squared pixel distance of every observation (0 where unobserved)."""
+        return self.residuals(x).square().sum(-1)
+
+    def residuals(self, x: torch.Tensor) -> torch.Tensor:
+        """(F, M, C, 2) px projection minus observation, 0 where unobserved."""
+        lengths, offsets, root, rotations = self.geometry(x)
+        geo = self.tree.forward(root, rotations, self.tree.bone_lengths(lengths))
+        uv = project_torch(self.tree.markers(geo, offsets), self.cameras).uv_px
+        keep = self.mask[..., None] & torch.isfinite(uv)
+        return torch.where(keep, uv - self.observed, torch.zeros((), dtype=F64))
+
+    def __call__(self, x_np: np.ndarray) -> tuple[float, np.ndarray]:
+        self.evaluations += 1
+        x = torch.tensor(x_np, dtype=F64, requires_grad=True)
+        loss = self.squared_errors(x).sum() / self.count
+        loss.backward()
+        value = float(loss.detach())
+        if not math.isfinite(value):
+            raise NumericalError("skeleton learning: the objective became non-finite")
+        return value, x.grad.numpy().copy()
+
+
+def _check_inputs(skeleton: Skeleton, cameras: CameraSet, uv: np.ndarray) -> None:
+    expected = (cameras.names and len(cameras), skeleton.n_markers)
+    if uv.ndim != 4 or uv.shape[1:] != (len(cameras), skeleton.n_markers, 2):
+        raise InputDataError(f"labels: expected uv of shape (frame, {expected[0]} cameras, {expected[1]} "
+                             f"markers, 2), got {uv.shape}")
+    if uv.shape[0] == 0:
+        raise InputDataError("labels: no labelled frames")
+    per_frame = np.isfinite(uv[..., 0]).sum(axis=(1, 2))
+    if np.all(per_frame == 0):
+        raise InputDataError("labels: every frame is empty; nothing to learn from")
+
+
+def learn_skeleton(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarray, uv: np.ndarray, *,
+                   species: str, weight_g: float, options: LearningOptions = LearningOptions(),
+                   progress: Progress | None = None) -> LearnedSkeleton:
+    """Fit bone lengths, marker offsets and one pose per labelled frame.
+
+    Parameters
+    ----------
+    skeleton
+        The skeleton definition (its allometry for ``species`` gives the length boxes).
+    cameras
+        Calibrated cameras, in the order of ``uv``'s camera axis.
+    frames
+        (F,) frame indices of the labelled frames.
+    uv
+        (F, C, M, 2) px labels in the skeleton's marker order, NaN where unlabelled.
+    species, weight_g
+        The animal.
+    options
+        Optimiser settings.
+    progress
+        Called as ``progress(stage, iteration, mse_px2)`` after each iteration.
+
+    Returns
+    -------
+    LearnedSkeleton
+    """
+    started = time.perf_counter()
+    uv = np.asarray(uv, dtype=float)
+    _check_inputs(skeleton, cameras, uv)
+    length_bounds = skeleton.length_bounds(species, weight_g)
+    offset_bounds = skeleton.offset_bounds(weight_g)
+    typical = np.clip(skeleton.typical_lengths(species, weight_g), length_bounds[:, 0], length_bounds[:, 1])
+    layout = _Layout(skeleton, uv.shape[0], offset_bounds)
+    objective = _Objective(skeleton, cameras, uv, layout)
+    bounds = _bounds(layout, skeleton, length_bounds, offset_bounds)
+
+    root, rotations, usable = initial_poses(skeleton, cameras, uv, None)
+    if not usable.all():
+        log.warning("%d labelled frames have too few labels to triangulate their snout and body axis; "
+                    "they start from the median position", int((~usable).sum()))
+    x0 = np.zeros(layout.size)
+    x0[:layout.G] = typical / LENGTH_SCALE_MM
+    poses = np.concatenate([root / ROOT_SCALE_MM,
+                            rotations.reshape(layout.F, -1)[:, layout.free_rotation] / ROTATION_SCALE], axis=1)
+    x0[layout.G + layout.K:] = poses.reshape(-1)
+    x0 = np.clip(x0, [lo if lo is not None else -np.inf for lo, _ in bounds],
+                 [hi if hi is not None else np.inf for _, hi in bounds])
+
+    history: list[float] = []
+    iterations = 0
+    problem = ReprojectionProblem(skeleton, cameras, uv, None, layout.A, layout.b, layout.free_rotation,
+                                  Scales(LENGTH_SCALE_MM, ROOT_SCALE_MM, ROTATION_SCALE))
+    lower = np.array([-np.inf if lo is None else lo for lo, _ in bounds])
+    upper = np.array([np.inf if hi is None else hi for _, hi in bounds])
+    n_global = layout.G + layout.K
+    glob_bounds = np.stack([lower[:n_global], upper[:n_global]], 1)
+    pose_bounds = np.stack([lower[n_global:n_global + layout.P], upper[n_global:n_global + layout.P]], 1)
+
+    def lm(stage: str, x: np.ndarray, optimise_global: bool, max_iterations: int) -> np.ndarray:
+        nonlocal iterations
+
+        def report(_it: int, cost: float) -> None:
+            nonlocal iterations
+            iterations += 1
+            history.append(cost / objective.count)
+            if progress is not None:
+                progress(stage, iterations, cost / objective.count)
+
+        result = levenberg_marquardt(problem, x[:n_global], x[n_global:].reshape(layout.F, layout.P),
+                                     glob_bounds, pose_bounds, optimise_global=optimise_global,
+                                     max_iterations=max_iterations, progress=report)
+        log.info("%s: %d Levenberg-Marquardt iterations, RMS error %.3f px (%s)", stage, result.iterations,
+                 math.sqrt(result.cost / objective.count), result.message)
+        return result.x
+
+    def lbfgsb(stage: str, x: np.ndarray, max_iterations: int) -> scipy.optimize.OptimizeResult:
+        nonlocal iterations
+        # Jacobi preconditioning: optimise y = x / s with s = 1 / |J column|
+        scale = np.ones_like(x)
+        if options.precondition:
+            xt = torch.as_tensor(x, dtype=F64)
+            norms = problem.column_norms(xt[:n_global], xt[n_global:].reshape(layout.F, layout.P))
+            positive = norms > 1e-9 * max(norms.max(), 1e-300)
+            scale = np.where(positive, 1.0 / np.maximum(norms, 1e-300), 1.0)
+            scale /= np.median(scale[positive]) if positive.any() else 1.0
+
+        def scaled_bound(value: float | None, k: int) -> float | None:
+            return None if value is None else value / scale[k]
+
+        y_bounds = [(scaled_bound(lo, k), scaled_bound(hi, k)) for k, (lo, hi) in enumerate(bounds)]
+
+        def fun(y: np.ndarray) -> tuple[float, np.ndarray]:
+            value, grad = objective(y * scale)
+            return value, grad * scale
+
+        def callback(intermediate_result: scipy.optimize.OptimizeResult) -> None:
+            nonlocal iterations
+            iterations += 1
+            history.append(float(intermediate_result.fun))
+            if progress is not None:
+                progress(stage, iterations, float(intermediate_result.fun))
+
+        # one BLAS thread: OpenBLAS workers spinning after L-BFGS-B's BLAS calls otherwise
+        # steal both cores from torch (measured: 4x slower objective evaluations)
+        with threadpool_limits(limits=1, user_api="blas"):
+            result = scipy.optimize.minimize(fun, x / scale, jac=True, method="L-BFGS-B", bounds=y_bounds,
+                                             callback=callback,
+                                             options={"ftol": options.ftol, "gtol": options.gtol,
+                                                      "maxcor": options.maxcor, "maxls": options.maxls,
+                                                      "maxiter": max_iterations,
+                                                      "maxfun": 20 * max_iterations})
+        log.info("%s: %d L-BFGS-B iterations, RMS error %.3f px (%s)", stage, result.nit,
+                 math.sqrt(result.fun), result.message)
+        result.x = result.x * scale
+        return result
+
+    with threadpool_limits(limits=1, user_api="blas"):
+        x = lm("poses", x0, False, options.pose_iterations)
+        x = lm("skeleton", x, True, options.joint_iterations)
+    final = lbfgsb("polish", x, options.max_iterations)
+    converged = bool(final.success) and final.nit < options.max_iterations
+
+    x = torch.as_tensor(final.x, dtype=F64)
+    with torch.no_grad():
+        lengths, offsets, root_t, rotations_t = objective.geometry(x)
+        errors = torch.sqrt(objective.squared_errors(x)).numpy()
+    errors = np.where(objective.mask.numpy(), errors, np.nan)
+    return LearnedSkeleton(
+        group_lengths=lengths.numpy().copy(), length_bounds=length_bounds, marker_offsets=offsets.numpy().copy(),
+        offset_bounds=offset_bounds, frames=np.asarray(frames, dtype=np.int64), root_position=root_t.numpy().copy(),
+        rotations=rotations_t.numpy().copy(), errors=np.swapaxes(errors, 1, 2), camera_names=cameras.names,
+        iterations=iterations, evaluations=objective.evaluations, wall_time_s=time.perf_counter() - started,
+        converged=converged, message=str(final.message), history=np.array(history))
