@@ -26,12 +26,14 @@ ROW = "row"
 COL = "col"
 COEFFICIENT = "coefficient"
 PAW = "paw"
+STATISTIC = "statistic"  # (count, mean, median, rmse, p95)
+BOUND = "bound"  # (low, high)
 
 #: Every axis name a session may use.
 AXES: frozenset[str] = frozenset(
     {
         FRAME, CAMERA, MARKER, JOINT, BONE, LENGTH_GROUP, STATE, STATE2, ITERATION,
-        SAMPLE, TRIGGER, CLOCK_PAIR, RECORD, XY, XYZ, ROW, COL, COEFFICIENT, PAW,
+        SAMPLE, TRIGGER, CLOCK_PAIR, RECORD, XY, XYZ, ROW, COL, COEFFICIENT, PAW, STATISTIC, BOUND,
     }
 )
 

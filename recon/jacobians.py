@@ -112,7 +112,7 @@ class MarkerJacobian:
         geometry = tree.forward(root, rotations, tree.bone_lengths(group_lengths))
         markers = tree.markers(geometry, offsets)
         # rotation chains without rest rotation: C_rot = C_b C0_b^T; the parent's chain for each bone
-        rest = torch.as_tensor(self.skeleton.rest_rotation, dtype=root.dtype)
+        rest = torch.tensor(self.skeleton.rest_rotation, dtype=root.dtype)
         chains = geometry.bone_frames @ rest.transpose(-1, -2)  # (F, B, 3, 3)
         eye = torch.eye(3, dtype=root.dtype).expand(F, 1, 3, 3)
         parent_chain = torch.cat([chains, eye], dim=1)[:, self._parent]  # (F, B, 3, 3)

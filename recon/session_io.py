@@ -7,6 +7,14 @@ Layouts (all lengths mm, angles rad, pixels px):
     coefficient) as OpenCV's k1 k2 p1 p2 k3, ``rvec`` (camera, xyz) rad and ``tvec``
     (camera, xyz) mm (world -> camera, X_c = R X + t), ``image_size`` (camera, xy) px;
     attrs ``source``, ``rms_px``.
+``/skeleton/<run>``
+    A learned animal: the definition's text, ``group_lengths`` (length_group,) with
+    ``length_bounds`` (length_group, bound) and ``length_binding`` (-1 lower, 0 inside, +1 upper),
+    ``bone_lengths`` (bone,), ``marker_offsets`` (marker, xyz) with ``offset_bounds`` and
+    ``offset_binding``, the fitted poses of the labelled frames (``frame``, ``root_position``,
+    ``rotations``), every label's reprojection ``errors`` (frame, camera, marker) px, residual
+    statistics overall (attrs), ``per_marker`` and ``per_camera`` (count, mean, median, rmse,
+    p95), the objective ``history`` and the optimiser's record in the attrs.
 ``/ground_truth/<run>``
     What a simulation knows exactly: ``joints`` (frame, joint, xyz), ``markers`` (frame,
     marker, xyz), ``rotations`` (frame, bone, xyz) Rodrigues vectors, ``group_lengths``
@@ -21,6 +29,7 @@ import numpy as np
 
 from lab.session import Session
 from recon.camera import Camera, CameraSet
+from recon.learn import LearnedSkeleton, ResidualStatistics
 from recon.motion import BEHAVIOURS, PAWS, SimulatedMotion
 from recon.skeleton import Skeleton
 
@@ -93,3 +102,51 @@ def write_ground_truth(session: Session, name: str, skeleton: Skeleton, motion: 
                              "skeleton_definition": skeleton.definition_toml,
                              "stride_frequency_hz": motion.stride_frequency_hz})
     return run.path
+
+
+def _statistics_rows(stats: list[ResidualStatistics]) -> np.ndarray:
+    return np.array([[s.count, s.mean, s.median, s.rmse, s.p95] for s in stats], dtype=float).reshape(-1, 5)
+
+
+def write_learned_skeleton(session: Session, name: str, skeleton: Skeleton, learned: LearnedSkeleton, *,
+                           attrs: dict[str, object], overwrite: bool = False) -> str:
+    """Store a learned skeleton as the run ``/skeleton/<name>``; returns the run path."""
+    overall = learned.overall
+    with session.new_run("skeleton", name, overwrite=overwrite) as run:
+        run.write_array("definition_toml", np.array(skeleton.definition_toml), dims=(), units="1")
+        run.write_array("length_groups", np.array(skeleton.length_groups), dims=("length_group",), units="1")
+        run.write_array("group_lengths", learned.group_lengths, dims=("length_group",), units="mm")
+        run.write_array("length_bounds", learned.length_bounds, dims=("length_group", "bound"), units="mm")
+        run.write_array("length_binding", learned.length_binding(), dims=("length_group",), units="1")
+        run.write_array("bone_names", np.array(skeleton.bone_names), dims=("bone",), units="1")
+        run.write_array("bone_lengths", skeleton.bone_lengths_from_groups(learned.group_lengths),
+                        dims=("bone",), units="mm")
+        run.write_array("marker_names", np.array(skeleton.marker_names), dims=("marker",), units="1")
+        run.write_array("marker_offsets", learned.marker_offsets, dims=("marker", "xyz"), units="mm")
+        run.write_array("offset_bounds", learned.offset_bounds, dims=("marker", "xyz", "bound"), units="mm")
+        run.write_array("offset_binding", learned.offset_binding(), dims=("marker", "xyz"), units="1")
+        run.write_array("frame", learned.frames, dims=("frame",), units="1")
+        run.write_array("root_position", learned.root_position, dims=("frame", "xyz"), units="mm")
+        run.write_array("rotations", learned.rotations, dims=("frame", "bone", "xyz"), units="rad")
+        run.write_array("camera_names", np.array(learned.camera_names), dims=("camera",), units="1")
+        run.write_array("errors", learned.errors, dims=("frame", "camera", "marker"), units="px")
+        run.write_array("per_marker", _statistics_rows(learned.per_marker()), dims=("marker", "statistic"),
+                        units="px", attrs={"columns": ["count", "mean", "median", "rmse", "p95"]})
+        run.write_array("per_camera", _statistics_rows(learned.per_camera()), dims=("camera", "statistic"),
+                        units="px", attrs={"columns": ["count", "mean", "median", "rmse", "p95"]})
+        run.write_array("history", learned.history, dims=("iteration",), units="1",
+                        attrs={"quantity": "mean squared reprojection error, px^2"})
+        run.write_attrs("", {**attrs, "skeleton": skeleton.name, "iterations": learned.iterations,
+                             "evaluations": learned.evaluations, "wall_time_s": learned.wall_time_s,
+                             "converged": learned.converged, "message": learned.message,
+                             "labels": overall.count, "mean_px": overall.mean, "median_px": overall.median,
+                             "rmse_px": overall.rmse, "p95_px": overall.p95})
+    return run.path
+
+
+def read_learned_skeleton(session: Session, name: str | None = None) -> tuple[str, np.ndarray, np.ndarray]:
+    """(definition text, group lengths (G,) mm, marker offsets (M, 3) mm) of a skeleton run."""
+    base = session.run_path("skeleton", name)
+    text = str(session.read_array(f"{base}/definition_toml").data)
+    return (text, session.read_array(f"{base}/group_lengths").data,
+            session.read_array(f"{base}/marker_offsets").data)

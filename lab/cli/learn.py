@@ -1,0 +1,70 @@
+"""``lab learn-skeleton``: bone lengths and marker offsets of the individual animal."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from lab.cli import console as consoles
+
+
+def learn_skeleton(
+    session: Annotated[Path, typer.Argument(help="The session file.", show_default=False)],
+    labels: Annotated[Optional[str], typer.Option("--labels", help="Labels run (default: the latest).")] = None,
+    calibration: Annotated[Optional[str], typer.Option("--calibration",
+                                                       help="Calibration run (default: the latest).")] = None,
+    name: Annotated[str, typer.Option("--name", help="Name of the skeleton run to write.")] = "learned",
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing skeleton run.")] = False,
+    skeleton: Annotated[Optional[str], typer.Option("--skeleton",
+                                                    help="Skeleton definition overriding the rig's.")] = None,
+    max_iterations: Annotated[int, typer.Option("--max-iterations", min=1,
+                                                help="Cap of the final L-BFGS-B stage.")] = 5000,
+) -> None:
+    """Learn the animal's bone lengths and marker offsets (and a pose per labelled frame) from a
+    session's manual labels, inside the allometric, marker and joint-limit boxes."""
+    from recon.learn import LearningOptions
+    from lab.workflows.learning import learn_session_skeleton
+
+    err = consoles.stderr()
+    with Progress(TextColumn("{task.description}"), BarColumn(bar_width=None), TextColumn("{task.fields[rms]}"),
+                  TimeElapsedColumn(), console=err, transient=True) as bar:
+        task = bar.add_task("learning the skeleton", total=None, rms="")
+
+        def progress(stage: str, iteration: int, mse: float) -> None:
+            bar.update(task, description=f"{stage}: iteration {iteration}", rms=f"RMS {math.sqrt(mse):.3f} px")
+
+        run, learned, definition = learn_session_skeleton(
+            session, labels_run=labels, calibration_run=calibration, name=name, overwrite=overwrite,
+            skeleton_override=skeleton, options=LearningOptions(max_iterations=max_iterations), progress=progress)
+    _report(run, learned, definition)
+
+
+def _report(run: str, learned, skeleton) -> None:
+    out = consoles.stdout()
+    o = learned.overall
+    out.print(f"{run}: skeleton '{skeleton.name}' learned from {len(learned.frames)} frames, {o.count} labels "
+              f"in {learned.wall_time_s:.1f} s ({learned.iterations} iterations; {learned.message})",
+              markup=False, highlight=False)
+    out.print(f"  reprojection error: mean {o.mean:.2f} px, median {o.median:.2f} px, RMSE {o.rmse:.2f} px, "
+              f"p95 {o.p95:.2f} px", markup=False, highlight=False)
+    table = Table(title="bone lengths (mm)", title_justify="left", header_style="bold")
+    for column in ("group", "length", "low", "high", "bound"):
+        table.add_column(column, justify="right" if column != "group" else "left")
+    binding = learned.length_binding()
+    for g, group in enumerate(skeleton.length_groups):
+        lo, hi = learned.length_bounds[g]
+        flag = {1: "upper", -1: "lower", 0: ""}[int(binding[g])]
+        table.add_row(group, f"{learned.group_lengths[g]:.2f}", f"{lo:.2f}", "inf" if math.isinf(hi) else f"{hi:.2f}",
+                      flag)
+    out.print(table)
+    cams = Table(title="per camera (px)", title_justify="left", header_style="bold")
+    for column in ("camera", "labels", "mean", "median", "RMSE", "p95"):
+        cams.add_column(column, justify="right" if column != "camera" else "left")
+    for name, s in zip(learned.camera_names, learned.per_camera()):
+        cams.add_row(name, str(s.count), f"{s.mean:.2f}", f"{s.median:.2f}", f"{s.rmse:.2f}", f"{s.p95:.2f}")
+    out.print(cams)

@@ -1,0 +1,92 @@
+"""Learn the individual animal from a session's labels: ``lab learn-skeleton``.
+
+Reads a labels run and a calibration run, maps them onto the rig's skeleton (cameras and
+markers by NAME), fits the skeleton (:func:`recon.learn.learn_skeleton`) and stores the
+result as a ``/skeleton/<run>`` in one provenance step. Nothing is written before the fit
+has succeeded, and an existing run is refused before any work unless overwriting.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+
+import numpy as np
+
+from detect.observations import MarkerLabels
+from detect.session_io import read_labels
+from lab.errors import InputDataError, RunExistsError
+from lab.session import Session, check_run_name
+from lab.workflows.importing import resolve_context
+from recon.camera import CameraSet
+from recon.learn import LearnedSkeleton, LearningOptions, Progress, learn_skeleton
+from recon.session_io import read_calibration, write_learned_skeleton
+from recon.skeleton import Skeleton
+
+log = logging.getLogger(__name__)
+
+DEFAULT_RUN = "learned"
+
+
+def _align(labels: MarkerLabels, cameras: CameraSet, skeleton: Skeleton, source: str) -> np.ndarray:
+    """Labels as (F, C, M, 2) in the calibration's camera order and the skeleton's marker order."""
+    missing = [c for c in cameras.names if c not in labels.camera_names]
+    if missing:
+        raise InputDataError(f"{source}: camera_names: the calibration's cameras {', '.join(missing)} have "
+                             f"no labels; labels have cameras {', '.join(labels.camera_names)}")
+    camera_order = [labels.camera_names.index(c) for c in cameras.names]
+    uv = np.full((len(labels.frames), len(cameras), skeleton.n_markers, 2), np.nan)
+    unknown = []
+    for j, name in enumerate(labels.marker_names):
+        m = skeleton.find_marker(name)
+        if m is None:
+            unknown.append(name)
+            continue
+        uv[:, :, m] = labels.uv[:, camera_order, j]
+    if unknown:
+        raise InputDataError(f"{source}: marker_names: {', '.join(unknown)} are not markers of skeleton "
+                             f"'{skeleton.name}'")
+    return uv
+
+
+def learn_session_skeleton(session_path: str | os.PathLike[str], *, labels_run: str | None = None,
+                           calibration_run: str | None = None, name: str = DEFAULT_RUN,
+                           overwrite: bool = False, skeleton_override: str | None = None,
+                           options: LearningOptions = LearningOptions(),
+                           progress: Progress | None = None) -> tuple[str, LearnedSkeleton, Skeleton]:
+    """Fit the animal's skeleton to a session's labels and store it.
+
+    Returns
+    -------
+    run_path, learned, skeleton
+        Where it was stored, the result, and the skeleton definition used.
+    """
+    path = Path(session_path)
+    context = resolve_context(path, skeleton=skeleton_override)
+    skeleton = context.skeleton
+    check_run_name(name, kind="skeleton", file=path)
+    with Session.open(path) as session:
+        if name in session.runs("skeleton") and not overwrite:
+            raise RunExistsError(f"session '{path}' already has a skeleton run '{name}'; pass --overwrite "
+                                 "to replace it or --name for another")
+        labels_path = session.run_path("labels", labels_run)
+        calibration_path = session.run_path("calibration", calibration_run)
+        labels = read_labels(session, labels_path.rsplit("/", 1)[1])
+        cameras = read_calibration(session, calibration_path.rsplit("/", 1)[1])
+    uv = _align(labels, cameras, skeleton, f"{path}:{labels_path}")
+    animal = context.rig.animal
+    log.info("learning the skeleton of a %g g %s from %d labelled frames (%d labels)", animal.weight_g,
+             animal.species, len(labels.frames), int(np.isfinite(uv[..., 0]).sum()))
+    learned = learn_skeleton(skeleton, cameras, labels.frames, uv, species=animal.species,
+                             weight_g=animal.weight_g, options=options, progress=progress)
+    parameters = {"labels": labels_path, "calibration": calibration_path, "name": name,
+                  "species": animal.species, "weight_g": animal.weight_g,
+                  "max_iterations": options.max_iterations}
+    with Session.open(path, "r+") as session:
+        with session.step("learn-skeleton", parameters) as step:
+            run = write_learned_skeleton(session, name, skeleton, learned, overwrite=overwrite, attrs={
+                "labels_run": labels_path, "calibration_run": calibration_path,
+                "species": animal.species, "weight_g": animal.weight_g})
+            step.add_output(run)
+    return run, learned, skeleton
