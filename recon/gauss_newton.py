@@ -88,6 +88,15 @@ class ReprojectionProblem:
         self.P = 3 + len(free_rotation)
         self.F = observed.shape[0]
 
+    def select_frames(self, index: slice | np.ndarray) -> "ReprojectionProblem":
+        """The same problem restricted to some frames (shares the model, slices the observations)."""
+        view = object.__new__(ReprojectionProblem)
+        view.__dict__.update(self.__dict__)
+        view.observed = self.observed[index]
+        view.sqrt_w = self.sqrt_w[index]
+        view.F = int(view.observed.shape[0])
+        return view
+
     # -- decoding -----------------------------------------------------------------------
     def decode(self, glob: torch.Tensor, poses: torch.Tensor):
         """(lengths mm (G,), offsets mm (M, 3), root mm (F, 3), rotations rad (F, B, 3))."""

@@ -3,8 +3,8 @@
 The snout (the root joint) is triangulated from the markers attached to it, or from the
 head's markers; the body axis runs from the trunk's markers to the snout. The global
 rotation puts the skeleton's rest axis (bones along +z, caudal) along that body axis with
-the back up; every other joint starts at the centre of its limits (a mid-range, standing
-posture), and unbounded components other than the global rotation at 0. (The reference
+the back up; every other joint starts in a typical rodent posture (:data:`RODENT_POSTURE_DEG`)
+where the skeleton has those bones and at the centre of its limits elsewhere. (The reference
 implementation started every frame from the first frame's labels; that is the bug this
 avoids.)
 """
@@ -17,10 +17,33 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from recon.camera import CameraSet
+from recon.rotations import MIRROR_ROTATION_VECTOR
 from recon.skeleton import Skeleton
 from recon.triangulation import triangulate
 
 log = logging.getLogger(__name__)
+
+#: A typical rodent posture: relative joint angles (degrees) of the LEFT side and the axial
+#: chain, the median posture of the published rig's rat (the reference's learned poses of
+#: table_1), left/right symmetrised. Bones not listed start at the centre of their limits.
+RODENT_POSTURE_DEG: dict[str, tuple[float, float, float]] = {
+    "cervical": (0.0, 0.0, 0.0),
+    "thoracic": (-24.0, 0.0, 0.0),
+    "lumbar": (72.0, 0.0, 0.0),
+    "sacrum": (-25.0, 0.0, 0.0),
+    "humerus_L": (78.0, -5.0, 5.0),
+    "radius_L": (80.0, 0.0, -37.0),
+    "metacarpal_L": (-27.0, 2.0, 0.0),
+    "femur_L": (76.0, 13.0, -44.0),
+    "tibia_L": (-75.0, 0.0, 0.0),
+    "metatarsus_L": (110.0, 0.0, 0.0),
+    "toe_L": (0.0, 0.0, 0.0),
+    "tail_1": (3.0, 0.0, 0.0),
+    "tail_2": (-8.0, 0.0, 0.0),
+    "tail_3": (-2.0, 0.0, 0.0),
+    "tail_4": (3.0, 0.0, 0.0),
+    "tail_5": (5.0, 0.0, 0.0),
+}
 
 #: Depth (in bones from the root) from which a marker counts as "trunk" for the body axis.
 _TRUNK_DEPTH = 3
@@ -33,6 +56,22 @@ def neutral_rotations(skeleton: Skeleton) -> np.ndarray:
     centre = np.zeros_like(lo)
     centre[bounded] = 0.5 * (lo[bounded] + hi[bounded])
     return centre
+
+
+def typical_rotations(skeleton: Skeleton) -> np.ndarray:
+    """(B, 3) rad: :data:`RODENT_POSTURE_DEG` for the bones the skeleton has (their mirrors too),
+    the centre of the limits elsewhere; clipped into the limits, fixed components 0."""
+    rotations = neutral_rotations(skeleton)
+    for name, angles in RODENT_POSTURE_DEG.items():
+        if name not in skeleton.bone_names:
+            continue
+        b = skeleton.bone_index(name)
+        rotations[b] = np.radians(angles)
+        partner = skeleton.mirror_bone[b]
+        if partner != b:
+            rotations[partner] = np.radians(angles) * MIRROR_ROTATION_VECTOR
+    clipped = np.clip(rotations, skeleton.limits[..., 0], skeleton.limits[..., 1])
+    return np.where(skeleton.free, clipped, 0.0)
 
 
 def _global_rotation(caudal: np.ndarray) -> np.ndarray:
@@ -50,7 +89,7 @@ def _global_rotation(caudal: np.ndarray) -> np.ndarray:
 
 
 def initial_poses(skeleton: Skeleton, cameras: CameraSet, uv: np.ndarray, weights: np.ndarray | None,
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                  posture: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Initial pose of every frame from that frame's own observations.
 
     Parameters
@@ -64,6 +103,8 @@ def initial_poses(skeleton: Skeleton, cameras: CameraSet, uv: np.ndarray, weight
     weights
         (F, C, M) weights of the observations (e.g. 1 for labels, confidence-thresholded
         detections); None for all 1.
+    posture
+        (B, 3) rad relative joint angles to start from; :func:`typical_rotations` by default.
 
     Returns
     -------
@@ -105,7 +146,8 @@ def initial_poses(skeleton: Skeleton, cameras: CameraSet, uv: np.ndarray, weight
         fill = np.median(snout[usable], axis=0)
         snout[~usable] = fill
         axis[~usable] = [1.0, 0.0, 0.0]
-    rotations = np.repeat(neutral_rotations(skeleton)[None], F, axis=0)
+    start = typical_rotations(skeleton) if posture is None else np.asarray(posture, dtype=float)
+    rotations = np.repeat(start[None], F, axis=0)
     # the bone(s) leaving the root carry the global rotation (the head, in the ACM skeleton)
     root_bones = np.flatnonzero(skeleton.bone_depth == 0)
     rotations[:, root_bones] = Rotation.from_matrix(_global_rotation(-axis)).as_rotvec()[:, None]

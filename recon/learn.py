@@ -36,7 +36,7 @@ from threadpoolctl import threadpool_limits
 from lab.errors import InputDataError, NumericalError
 from recon.camera import CameraSet, project_torch
 from recon.gauss_newton import ReprojectionProblem, Scales, levenberg_marquardt
-from recon.initialise import initial_poses
+from recon.initialise import initial_poses, neutral_rotations, typical_rotations
 from recon.kinematics import KinematicTree
 from recon.skeleton import Skeleton
 
@@ -410,9 +410,44 @@ def learn_skeleton(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarray, u
         result.x = result.x * scale
         return result
 
+    def frame_costs(glob: np.ndarray, poses: np.ndarray, index: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            r = problem.select_frames(index).residuals(torch.as_tensor(glob, dtype=F64),
+                                                       torch.as_tensor(poses, dtype=F64))
+        return r.square().sum(dim=(1, 2, 3)).numpy()
+
+    def refit_poor_frames(x: np.ndarray) -> np.ndarray:
+        """Frames stuck in a poor local minimum get fresh starts (the skeleton is now right)."""
+        glob, poses = x[:n_global], x[n_global:].reshape(layout.F, layout.P).copy()
+        everything = np.arange(layout.F)
+        costs = frame_costs(glob, poses, everything)
+        counts = objective.mask.sum(dim=(1, 2)).numpy()
+        rms = np.sqrt(costs / np.maximum(2 * counts, 1))
+        median = float(np.median(rms[counts > 0])) if (counts > 0).any() else 0.0
+        poor = np.flatnonzero((rms > max(1.5 * median, median + 1.0)) & (counts > 0))
+        if poor.size == 0:
+            return x
+        best, best_cost = poses[poor].copy(), costs[poor].copy()
+        for posture in (typical_rotations(skeleton), neutral_rotations(skeleton)):
+            root_p, rot_p, _ = initial_poses(skeleton, cameras, uv[poor], None, posture)
+            start = np.concatenate([root_p / ROOT_SCALE_MM,
+                                    rot_p.reshape(len(poor), -1)[:, layout.free_rotation] / ROTATION_SCALE], 1)
+            start = np.clip(start, pose_bounds[:, 0], pose_bounds[:, 1])
+            result = levenberg_marquardt(problem.select_frames(poor), glob, start, glob_bounds, pose_bounds,
+                                         optimise_global=False, max_iterations=options.pose_iterations)
+            candidate = result.x[n_global:].reshape(len(poor), layout.P)
+            cost = frame_costs(glob, candidate, poor)
+            better = cost < best_cost
+            best[better], best_cost[better] = candidate[better], cost[better]
+        improved = int((best_cost < costs[poor] - 1e-9).sum())
+        log.info("re-fitted %d poorly fitting frames from fresh starts; %d improved", len(poor), improved)
+        poses[poor] = best
+        return np.concatenate([glob, poses.reshape(-1)])
+
     with threadpool_limits(limits=1, user_api="blas"):
         x = lm("poses", x0, False, options.pose_iterations)
         x = lm("skeleton", x, True, options.joint_iterations)
+        x = refit_poor_frames(x)
     final = lbfgsb("polish", x, options.max_iterations)
     converged = bool(final.success) and final.nit < options.max_iterations
 

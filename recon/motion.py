@@ -33,6 +33,7 @@ import torch
 from scipy.ndimage import gaussian_filter1d
 from scipy.spatial.transform import Rotation
 
+from recon.initialise import RODENT_POSTURE_DEG
 from recon.kinematics import KinematicTree, PoseGeometry
 from recon.rotations import MIRROR_ROTATION_VECTOR
 from recon.skeleton import Skeleton
@@ -47,26 +48,7 @@ DUTY_FACTOR = 0.6
 #: Stride frequency at the reference speed, Hz (gait cycles in Monsees et al. 2022).
 STRIDE_FREQUENCY_HZ = {"rat": 3.14, "mouse": 2.24}
 
-# Neutral relative joint angles (degrees) of the LEFT side and the axial chain: the median
-# posture of the real rat of the published rig (reference poses, table_1), symmetrised.
-_NEUTRAL_DEG = {
-    "cervical": (0.0, 0.0, 0.0),
-    "thoracic": (-24.0, 0.0, 0.0),
-    "lumbar": (72.0, 0.0, 0.0),
-    "sacrum": (-25.0, 0.0, 0.0),
-    "humerus_L": (78.0, -5.0, 5.0),
-    "radius_L": (80.0, 0.0, -37.0),
-    "metacarpal_L": (-27.0, 2.0, 0.0),
-    "femur_L": (76.0, 13.0, -44.0),
-    "tibia_L": (-75.0, 0.0, 0.0),
-    "metatarsus_L": (110.0, 0.0, 0.0),
-    "toe_L": (0.0, 0.0, 0.0),
-    "tail_1": (3.0, 0.0, 0.0),
-    "tail_2": (-8.0, 0.0, 0.0),
-    "tail_3": (-2.0, 0.0, 0.0),
-    "tail_4": (3.0, 0.0, 0.0),
-    "tail_5": (5.0, 0.0, 0.0),
-}
+_NEUTRAL_DEG = RODENT_POSTURE_DEG
 _HEAD_ELEVATION_DEG = 11.0  # snout -> skull rises by this much in the neutral posture
 
 #: What a skeleton must have for this generator to animate it.

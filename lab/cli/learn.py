@@ -68,3 +68,35 @@ def _report(run: str, learned, skeleton) -> None:
     for name, s in zip(learned.camera_names, learned.per_camera()):
         cams.add_row(name, str(s.count), f"{s.mean:.2f}", f"{s.median:.2f}", f"{s.rmse:.2f}", f"{s.p95:.2f}")
     out.print(cams)
+
+
+def fit_poses(
+    session: Annotated[Path, typer.Argument(help="The session file.", show_default=False)],
+    detections: Annotated[Optional[str], typer.Option("--detections", help="Detections run (default: latest).")] = None,
+    skeleton: Annotated[Optional[str], typer.Option("--skeleton", help="Skeleton run (default: latest).")] = None,
+    calibration: Annotated[Optional[str], typer.Option("--calibration",
+                                                       help="Calibration run (default: latest).")] = None,
+    name: Annotated[str, typer.Option("--name", help="Reconstruction run to write.")] = "joint-angle",
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing run.")] = False,
+    threshold: Annotated[float, typer.Option("--confidence", min=0.0, max=1.0,
+                                             help="Use detections more confident than this.")] = 0.9,
+) -> None:
+    """Fit every frame of a detections run alone (the paper's joint angle model) with the learned
+    skeleton, each frame starting from the previous one; writes a reconstruction run."""
+    from recon.posefit import PoseFitOptions
+    from lab.workflows.learning import fit_session_poses
+
+    err = consoles.stderr()
+    with Progress(TextColumn("{task.description}"), BarColumn(bar_width=None), TimeElapsedColumn(), console=err,
+                  transient=True) as bar:
+        task = bar.add_task("fitting frames", total=None)
+        run, track = fit_session_poses(session, detections_run=detections, skeleton_run=skeleton,
+                                       calibration_run=calibration, name=name, overwrite=overwrite,
+                                       options=PoseFitOptions(confidence_threshold=threshold),
+                                       progress=lambda done, total: bar.update(task, completed=done, total=total))
+    import numpy as np
+
+    out = consoles.stdout()
+    out.print(f"{run}: {int(track.fitted.sum())} of {len(track.frames)} frames fitted alone in "
+              f"{track.wall_time_s:.1f} s; RMS reprojection error median {np.nanmedian(track.rms_px):.2f} px, "
+              f"p95 {np.nanpercentile(track.rms_px, 95):.2f} px", markup=False, highlight=False)

@@ -56,6 +56,7 @@ def _register_commands() -> None:
     app.command("inspect", help=inspect.inspect.__doc__)(inspect.inspect)
     app.command("simulate", help=simulate.simulate.__doc__)(simulate.simulate)
     app.command("learn-skeleton", help=learn.learn_skeleton.__doc__)(learn.learn_skeleton)
+    app.command("fit-poses", help=learn.fit_poses.__doc__)(learn.fit_poses)
     app.command("demo", help=demo.demo.__doc__)(demo.demo)
 
 

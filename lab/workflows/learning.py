@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import logging
 import os
+from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -23,6 +25,9 @@ from recon.camera import CameraSet
 from recon.learn import LearnedSkeleton, LearningOptions, Progress, learn_skeleton
 from recon.session_io import read_calibration, write_learned_skeleton
 from recon.skeleton import Skeleton
+
+if TYPE_CHECKING:
+    from recon.posefit import PoseFitOptions, PoseTrack
 
 log = logging.getLogger(__name__)
 
@@ -90,3 +95,64 @@ def learn_session_skeleton(session_path: str | os.PathLike[str], *, labels_run: 
                 "species": animal.species, "weight_g": animal.weight_g})
             step.add_output(run)
     return run, learned, skeleton
+
+
+def fit_session_poses(session_path: str | os.PathLike[str], *, detections_run: str | None = None,
+                      skeleton_run: str | None = None, calibration_run: str | None = None,
+                      name: str = "joint-angle", overwrite: bool = False,
+                      options: PoseFitOptions | None = None,
+                      progress: Callable[[int, int], None] | None = None) -> tuple[str, PoseTrack]:
+    """Fit every frame of a detections run alone with the learned skeleton; store a reconstruction run.
+
+    The run ``/reconstruction/<name>`` holds ``frame``, ``root_position``, ``rotations``,
+    ``joints``, ``markers``, reprojected ``uv`` (px), ``rms_px``, ``observations`` and
+    ``fitted``, with ``method = "joint angle model (per-frame fit)"``.
+    """
+    from detect.session_io import read_detections
+    from recon.camera import project
+    from recon.posefit import PoseFitOptions, fit_poses
+    from recon.session_io import read_learned_skeleton
+    from recon.skeleton import Skeleton as _Skeleton
+
+    options = options or PoseFitOptions()
+    path = Path(session_path)
+    check_run_name(name, kind="reconstruction", file=path)
+    with Session.open(path) as session:
+        if name in session.runs("reconstruction") and not overwrite:
+            raise RunExistsError(f"session '{path}' already has a reconstruction run '{name}'; pass --overwrite")
+        detections_path = session.run_path("detection", detections_run)
+        skeleton_path = session.run_path("skeleton", skeleton_run)
+        calibration_path = session.run_path("calibration", calibration_run)
+        detections = read_detections(session, detections_path.rsplit("/", 1)[1])
+        text, lengths, offsets = read_learned_skeleton(session, skeleton_path.rsplit("/", 1)[1])
+        cameras = read_calibration(session, calibration_path.rsplit("/", 1)[1])
+    skeleton = _Skeleton.from_toml(text, source=f"{path}:{skeleton_path}/definition_toml")
+    labels_like = MarkerLabels.create(detections.frames, detections.uv, detections.camera_names,
+                                      detections.marker_names)
+    uv = _align(labels_like, cameras, skeleton, f"{path}:{detections_path}")
+    confidence = np.zeros(uv.shape[:-1])
+    order = [detections.camera_names.index(c) for c in cameras.names]
+    for j, marker in enumerate(detections.marker_names):
+        confidence[:, :, skeleton.find_marker(marker)] = detections.confidence[:, order, j]
+    track = fit_poses(skeleton, cameras, detections.frames, uv, confidence, lengths, offsets, options=options,
+                      progress=progress)
+    reprojected = np.swapaxes(project(track.markers, cameras), 1, 2)
+    with Session.open(path, "r+") as session:
+        with session.step("fit-poses", {"detections": detections_path, "skeleton": skeleton_path,
+                                        "calibration": calibration_path, "name": name,
+                                        "confidence_threshold": options.confidence_threshold}) as step:
+            with session.new_run("reconstruction", name, overwrite=overwrite) as run:
+                run.write_array("frame", track.frames, dims=("frame",), units="1")
+                run.write_array("root_position", track.root_position, dims=("frame", "xyz"), units="mm")
+                run.write_array("rotations", track.rotations, dims=("frame", "bone", "xyz"), units="rad")
+                run.write_array("joints", track.joints, dims=("frame", "joint", "xyz"), units="mm")
+                run.write_array("markers", track.markers, dims=("frame", "marker", "xyz"), units="mm")
+                run.write_array("uv", reprojected, dims=("frame", "camera", "marker", "xy"), units="px")
+                run.write_array("rms_px", track.rms_px, dims=("frame",), units="px")
+                run.write_array("observations", track.observations, dims=("frame",), units="1")
+                run.write_array("fitted", track.fitted, dims=("frame",), units="1")
+                run.write_attrs("", {"method": "joint angle model (per-frame fit)", "detections_run": detections_path,
+                                     "skeleton_run": skeleton_path, "calibration_run": calibration_path,
+                                     "wall_time_s": track.wall_time_s})
+            step.add_output(run.path)
+    return run.path, track
