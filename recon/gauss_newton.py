@@ -216,7 +216,10 @@ def levenberg_marquardt(problem: ReprojectionProblem, glob: np.ndarray, poses: n
         for _attempt in range(12):
             Vd = V + lam * torch.diag_embed(torch.diagonal(V, dim1=1, dim2=2)) + (lam * 1e-6 + 1e-12) * eye_p
             Vd = Vd + torch.diag_embed(act_p.to(F64))
-            chol = torch.linalg.cholesky(Vd)
+            chol, info = torch.linalg.cholesky_ex(Vd)
+            if bool((info != 0).any()) or not bool(torch.isfinite(Vd).all()):
+                lam *= 10.0
+                continue
             if optimise_global:
                 Vinv_Wt = torch.cholesky_solve(W.transpose(1, 2), chol)  # (F, P, K)
                 Vinv_b = torch.cholesky_solve(grad_p[..., None], chol)[..., 0]  # (F, P)

@@ -81,7 +81,8 @@ def _global_rotation(caudal: np.ndarray) -> np.ndarray:
     y = up - (z @ up)[:, None] * z
     norm = np.linalg.norm(y, axis=-1, keepdims=True)
     # a vertical body axis (a rearing animal seen straight): any dorsal direction will do
-    fallback = np.cross(z, np.array([1.0, 0.0, 0.0]))
+    helper = np.where(np.abs(z[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
+    fallback = np.cross(z, helper)
     y = np.where(norm > 1e-6, y / np.maximum(norm, 1e-12), fallback / np.linalg.norm(fallback, axis=-1,
                                                                                         keepdims=True))
     x = np.cross(y, z)

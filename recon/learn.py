@@ -63,6 +63,10 @@ class LearningOptions:
         L-BFGS-B's number of corrections. The reference used 100; with ~10^4 variables
         L-BFGS-B's own bookkeeping then costs ~0.1 s per iteration, more than the objective,
         so the default is 20 (the preconditioning below keeps the iteration count low).
+    stall_window, stall_gain_px
+        The L-BFGS-B stage also stops when the RMS error fell by less than ``stall_gain_px``
+        over the last ``stall_window`` iterations (0 disables this): the reference's ftol
+        keeps polishing the fourth decimal of the error for thousands of iterations.
     precondition
         Rescale every variable by the norm of its Jacobian column at the start of each stage
         (Jacobi preconditioning), so that a unit step moves the projections about equally
@@ -78,6 +82,8 @@ class LearningOptions:
     maxcor: int = 20
     maxls: int = 200
     precondition: bool = True
+    stall_window: int = 200
+    stall_gain_px: float = 0.002
     max_iterations: int = 5000
     pose_iterations: int = 30
     joint_iterations: int = 100
@@ -389,12 +395,18 @@ def learn_skeleton(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarray, u
             value, grad = objective(y * scale)
             return value, grad * scale
 
+        rms_trace: list[float] = []
+
         def callback(intermediate_result: scipy.optimize.OptimizeResult) -> None:
             nonlocal iterations
             iterations += 1
             history.append(float(intermediate_result.fun))
+            rms_trace.append(math.sqrt(max(float(intermediate_result.fun), 0.0)))
             if progress is not None:
                 progress(stage, iterations, float(intermediate_result.fun))
+            window = options.stall_window
+            if window and len(rms_trace) > window and rms_trace[-1 - window] - rms_trace[-1] < options.stall_gain_px:
+                raise StopIteration  # scipy's way to end a minimisation from the callback
 
         # one BLAS thread: OpenBLAS workers spinning after L-BFGS-B's BLAS calls otherwise
         # steal both cores from torch (measured: 4x slower objective evaluations)
@@ -449,7 +461,7 @@ def learn_skeleton(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarray, u
         x = lm("skeleton", x, True, options.joint_iterations)
         x = refit_poor_frames(x)
     final = lbfgsb("polish", x, options.max_iterations)
-    converged = bool(final.success) and final.nit < options.max_iterations
+    converged = final.nit < options.max_iterations
 
     x = torch.as_tensor(final.x, dtype=F64)
     with torch.no_grad():
