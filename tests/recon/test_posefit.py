@@ -64,3 +64,21 @@ def test_frames_without_observations_keep_the_previous_pose(session: Path) -> No
     assert track.fitted.tolist() == [True, True, True, False, True, True]
     np.testing.assert_array_equal(track.rotations[3], track.rotations[2])
     assert np.isnan(track.rms_px[3]) and track.observations[3] == 0
+
+
+def test_fit_poses_command_writes_a_reconstruction_run(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "s.h5"
+    assert run(["-q", "simulate", "--rig", str(ROOT / "rigs" / "sim-4cam.toml"), "-n", "60", "--labels", "30",
+                "--seed", "12", "--out", str(path)]) == 0
+    assert run(["-q", "learn-skeleton", str(path), "--max-iterations", "200"]) == 0
+    assert run(["-q", "fit-poses", str(path)]) == 0
+    assert "/reconstruction/joint-angle" in capsys.readouterr().out
+    with Session.open(path) as s:
+        joints = s.read_array("/reconstruction/joint-angle/joints")
+        truth = s.read_array("/ground_truth/sim/joints").data
+        assert joints.units == "mm" and joints.data.shape == truth.shape
+        assert s.read_array("/reconstruction/joint-angle/uv").data.shape == (60, 4, 43, 2)
+        assert "joint angle model" in s.read_attrs("/reconstruction/joint-angle")["method"]
+        assert [r["command"] for r in s.provenance()] == ["simulate", "learn-skeleton", "fit-poses"]
+    assert np.median(np.linalg.norm(joints.data - truth, axis=-1)) < 8.0  # learned skeleton, 30 labelled frames
+    assert run(["fit-poses", str(path)]) == 4  # the run exists: refused without --overwrite
