@@ -538,6 +538,21 @@ def _tensors_for(cameras: CameraLike | CameraTensors, like: torch.Tensor) -> Cam
     raise TypeError(f"expected Camera, CameraSet or CameraTensors; got {type(cameras)}")
 
 
+def _pinhole(points_mm: torch.Tensor, parameters: CameraTensors
+             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(uv px NaN behind, depth mm, in front, depth made safe to divide by, normalised xy)."""
+    camera_frame = torch.einsum("cij,...j->...ci", parameters.rotation, points_mm) \
+        + parameters.translation_mm
+    depth = camera_frame[..., 2]
+    in_front = depth > 0
+    safe_depth = torch.where(in_front, depth, torch.ones_like(depth))
+    normalised = camera_frame[..., :2] / safe_depth[..., None]
+    distorted = distort_normalised_torch(normalised, parameters.distortion)
+    uv = distorted * parameters.focal_px + parameters.principal_point_px
+    uv = torch.where(in_front[..., None], uv, torch.full_like(uv, float("nan")))
+    return uv, depth, in_front, safe_depth, normalised
+
+
 def project_torch(points_mm: torch.Tensor,
                   cameras: CameraLike | CameraTensors) -> TorchProjection:
     """Project world points into all cameras at once; differentiable, batched.
@@ -561,15 +576,7 @@ def project_torch(points_mm: torch.Tensor,
     if not points_mm.is_floating_point():
         raise TypeError(f"points_mm must be a floating-point tensor; got {points_mm.dtype}")
     parameters = _tensors_for(cameras, points_mm)
-    camera_frame = torch.einsum("cij,...j->...ci", parameters.rotation, points_mm) \
-        + parameters.translation_mm
-    depth = camera_frame[..., 2]
-    in_front = depth > 0
-    safe_depth = torch.where(in_front, depth, torch.ones_like(depth))
-    normalised = camera_frame[..., :2] / safe_depth[..., None]
-    distorted = distort_normalised_torch(normalised, parameters.distortion)
-    uv = distorted * parameters.focal_px + parameters.principal_point_px
-    uv = torch.where(in_front[..., None], uv, torch.full_like(uv, float("nan")))
+    uv, depth, _, _, _ = _pinhole(points_mm, parameters)
     if isinstance(cameras, Camera):
         return TorchProjection(uv[..., 0, :], depth[..., 0])
     return TorchProjection(uv, depth)
@@ -596,15 +603,7 @@ def project_with_jacobian_torch(points_mm: torch.Tensor, cameras: CameraSet | Ca
         ``(..., camera)`` camera-frame Z, mm.
     """
     parameters = _tensors_for(cameras, points_mm)
-    camera_frame = torch.einsum("cij,...j->...ci", parameters.rotation, points_mm) \
-        + parameters.translation_mm
-    depth = camera_frame[..., 2]
-    in_front = depth > 0
-    safe_depth = torch.where(in_front, depth, torch.ones_like(depth))
-    normalised = camera_frame[..., :2] / safe_depth[..., None]
-    distorted = distort_normalised_torch(normalised, parameters.distortion)
-    uv = distorted * parameters.focal_px + parameters.principal_point_px
-    uv = torch.where(in_front[..., None], uv, torch.full_like(uv, float("nan")))
+    uv, depth, in_front, safe_depth, normalised = _pinhole(points_mm, parameters)
     # d x_n / d X_c = [[1/Z, 0, -x/Z], [0, 1/Z, -y/Z]]
     inv = 1.0 / safe_depth
     zero = torch.zeros_like(inv)
