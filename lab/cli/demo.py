@@ -22,8 +22,9 @@ def demo(
     """Run kinelab end to end on the simulated rig and summarise what it produced.
 
     Today: simulate a recording (cameras, triggers, detections, labels, ground truth) into
-    OUT/session.h5 and check its parts against each other. Later stages (calibration,
-    skeleton learning, reconstruction) join as they are built.
+    OUT/session.h5, check its parts against each other, and learn the animal's skeleton from
+    the labelled frames, compared with the true one. Later stages (calibration,
+    reconstruction) join as they are built.
     """
     from lab.errors import SessionError
     from lab.rig import load_rig
@@ -44,7 +45,17 @@ def demo(
                                overwrite=True)
     print_simulation(console, summary)
     print_consistency(console, check_simulated_session(session_path))
+    from lab.workflows.learning import learn_session_skeleton
+
+    run, learned, skeleton = learn_session_skeleton(session_path, labels_run="sim", calibration_run="truth")
     with Session.open(session_path) as session:
+        truth = session.read_array("/ground_truth/sim/group_lengths").data
         steps = [record["command"] for record in session.provenance()]
+    error = abs(learned.group_lengths - truth)
+    body = [g for g, name in enumerate(skeleton.length_groups) if not name.startswith("tail")]
+    o = learned.overall
+    console.print(f"  skeleton   {run}: learned in {learned.wall_time_s:.1f} s from {len(learned.frames)} frames; "
+                  f"reprojection RMSE {o.rmse:.2f} px; bone lengths vs truth: mean error {error.mean():.2f} mm "
+                  f"({error[body].mean():.2f} mm without the tail)", markup=False, highlight=False)
     console.print(f"  provenance {', '.join(steps)}; inspect it with: lab inspect {session_path}",
                   markup=False, highlight=False)

@@ -150,6 +150,9 @@ def test_demo_prints_a_summary(tmp_path: Path, capsys: pytest.CaptureFixture[str
     assert (tmp_path / "demo" / "session.h5").is_file()
     median_mm = float(out.split("median ")[1].split(" mm")[0])
     assert 0.0 < median_mm < 5.0
+    assert "/skeleton/learned" in out
+    body_error = float(out.split("mm (")[1].split(" mm without the tail")[0])
+    assert body_error < 2.0  # learned bone lengths against the simulated animal
 
 
 @pytest.mark.parametrize("edit,fragments", [
