@@ -25,13 +25,17 @@ def session(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
+def _model(path: Path):
+    """The true animal and cameras of a simulated session, and its detections."""
+    with Session.open(path) as s:
+        return (load_skeleton("acm-rodent"), read_calibration(s, "truth"), read_detections(s, "sim"),
+                s.read_array("/ground_truth/sim/group_lengths").data,
+                s.read_array("/ground_truth/sim/marker_offsets").data)
+
+
 def test_each_frame_fitted_alone_lands_on_the_truth(session: Path) -> None:
-    skeleton = load_skeleton("acm-rodent")
+    skeleton, cameras, detections, lengths, offsets = _model(session)
     with Session.open(session) as s:
-        cameras = read_calibration(s, "truth")
-        detections = read_detections(s, "sim")
-        lengths = s.read_array("/ground_truth/sim/group_lengths").data
-        offsets = s.read_array("/ground_truth/sim/marker_offsets").data
         joints = s.read_array("/ground_truth/sim/joints").data
         outliers = s.read_array("/ground_truth/sim/outlier").data
     track = fit_poses(skeleton, cameras, detections.frames, detections.uv, detections.confidence, lengths, offsets)
@@ -51,12 +55,7 @@ def test_each_frame_fitted_alone_lands_on_the_truth(session: Path) -> None:
 
 
 def test_frames_without_observations_keep_the_previous_pose(session: Path) -> None:
-    skeleton = load_skeleton("acm-rodent")
-    with Session.open(session) as s:
-        cameras = read_calibration(s, "truth")
-        detections = read_detections(s, "sim")
-        lengths = s.read_array("/ground_truth/sim/group_lengths").data
-        offsets = s.read_array("/ground_truth/sim/marker_offsets").data
+    skeleton, cameras, detections, lengths, offsets = _model(session)
     uv = detections.uv[:6].copy()
     uv[3] = np.nan
     track = fit_poses(skeleton, cameras, detections.frames[:6], uv, detections.confidence[:6], lengths, offsets,
