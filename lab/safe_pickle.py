@@ -27,11 +27,13 @@ from __future__ import annotations
 
 import builtins
 import collections
+import contextlib
 import io
 import logging
 import os
 import pickle
 import zipfile
+from collections.abc import Iterator
 from typing import IO, Any
 
 import numpy as np
@@ -185,6 +187,27 @@ def _unwrap(array: np.ndarray) -> object:
     return array
 
 
+@contextlib.contextmanager
+def _file_errors(source: str, expected: str) -> Iterator[None]:
+    """Turn the OS's errors on opening ``source`` into InputDataError messages."""
+    try:
+        yield
+    except FileNotFoundError:
+        raise InputDataError(f"{source}: file not found") from None
+    except IsADirectoryError:
+        raise InputDataError(f"{source}: expected a {expected}, got a directory") from None
+    except PermissionError as exc:
+        raise InputDataError(f"{source}: cannot read: {exc.strerror}") from None
+
+
+@contextlib.contextmanager
+def _zip_errors(source: str) -> Iterator[None]:
+    try:
+        yield
+    except (zipfile.BadZipFile, EOFError) as exc:
+        raise InputDataError(f"{source}: not a numpy .npz archive (zip) or truncated ({exc})") from None
+
+
 def load_npy(path: str | os.PathLike[str]) -> object:
     """Load a ``.npy`` file without running arbitrary pickles.
 
@@ -206,15 +229,9 @@ def load_npy(path: str | os.PathLike[str]) -> object:
         names anything outside the allow-list (the message names the file and the global).
     """
     source = str(path)
-    try:
+    with _file_errors(source, ".npy file"):
         with open(path, "rb") as fh:
             result = _unwrap(_read_array(fh, source))
-    except FileNotFoundError:
-        raise InputDataError(f"{source}: file not found") from None
-    except IsADirectoryError:
-        raise InputDataError(f"{source}: expected a .npy file, got a directory") from None
-    except PermissionError as exc:
-        raise InputDataError(f"{source}: cannot read: {exc.strerror}") from None
     log.debug("loaded %s (restricted unpickler)", source)
     return result
 
@@ -241,7 +258,7 @@ def load_npz(path: str | os.PathLike[str]) -> dict[str, object]:
     """
     source = str(path)
     result: dict[str, object] = {}
-    try:
+    with _file_errors(source, ".npz file"), _zip_errors(source):
         with zipfile.ZipFile(path) as archive:
             for info in archive.infolist():
                 if info.is_dir():
@@ -253,15 +270,6 @@ def load_npz(path: str | os.PathLike[str]) -> dict[str, object]:
                 except (zipfile.BadZipFile, EOFError, OSError, ValueError) as exc:
                     raise InputDataError(f"{where}: damaged archive member ({exc})") from None
                 result[key] = _unwrap(_read_array(io.BytesIO(data), where))
-    except FileNotFoundError:
-        raise InputDataError(f"{source}: file not found") from None
-    except IsADirectoryError:
-        raise InputDataError(f"{source}: expected a .npz file, got a directory") from None
-    except PermissionError as exc:
-        raise InputDataError(f"{source}: cannot read: {exc.strerror}") from None
-    except (zipfile.BadZipFile, EOFError) as exc:
-        raise InputDataError(f"{source}: not a numpy .npz archive (zip) or truncated ({exc})"
-                             ) from None
     log.debug("loaded %s: %s (restricted unpickler)", source, ", ".join(result) or "no arrays")
     return result
 

@@ -33,7 +33,7 @@ import numpy.typing as npt
 import torch
 
 from lab.errors import InputDataError
-from recon.rotations import (rotation_matrix_from_rvec, rvec_from_rotation_matrix)
+from recon.rotations import rotation_matrix_from_rvec, rvec_from_rotation_matrix
 
 logger = logging.getLogger(__name__)
 

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from recon.camera import CameraSet, project_with_jacobian_torch
+from recon.camera import CameraSet, project_torch, project_with_jacobian_torch
 from recon.jacobians import MarkerJacobian
 from recon.skeleton import Skeleton
 
@@ -109,13 +109,16 @@ class ReprojectionProblem:
         return lengths, offsets, root, flat.reshape(poses.shape[0], -1, 3)
 
     def residuals(self, glob: torch.Tensor, poses: torch.Tensor) -> torch.Tensor:
-        """(F, M, C, 2) weighted residuals (0 where unobserved or behind a camera)."""
+        """(F, M, C, 2) weighted residuals, 0 where unobserved or behind a camera.
+
+        Differentiable (autograd): the masked entries get zero gradient, not NaN.
+        """
         lengths, offsets, root, rotations = self.decode(glob, poses)
         tree = self.jac.tree
         markers = tree.markers(tree.forward(root, rotations, tree.bone_lengths(lengths)), offsets)
-        uv, _, _ = project_with_jacobian_torch(markers, self.cameras)
-        r = (uv - self.observed) * self.sqrt_w[..., None]
-        return torch.nan_to_num(r, nan=0.0)
+        uv = project_torch(markers, self.cameras).uv_px
+        keep = (self.sqrt_w[..., None] > 0) & torch.isfinite(uv)
+        return torch.where(keep, (uv - self.observed) * self.sqrt_w[..., None], torch.zeros((), dtype=F64))
 
     def cost(self, glob: torch.Tensor, poses: torch.Tensor) -> float:
         return float(self.residuals(glob, poses).square().sum())

@@ -19,6 +19,7 @@ import torch
 from recon.rotations import rotation_matrix_from_rvec_torch as rodrigues
 from recon.skeleton import Skeleton
 
+
 @dataclass(frozen=True)
 class PoseGeometry:
     """The result of forward kinematics for a batch of poses.

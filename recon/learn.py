@@ -36,10 +36,9 @@ import torch
 from threadpoolctl import threadpool_limits
 
 from lab.errors import InputDataError, NumericalError
-from recon.camera import CameraSet, project_torch
+from recon.camera import CameraSet
 from recon.gauss_newton import ReprojectionProblem, Scales, levenberg_marquardt
 from recon.initialise import initial_poses, neutral_rotations, typical_rotations
-from recon.kinematics import KinematicTree
 from recon.skeleton import Skeleton
 
 log = logging.getLogger(__name__)
@@ -222,9 +221,6 @@ class _Layout:
         self.b = b
         self.size = self.G + self.K + self.F * self.P
 
-    def split(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        G, K = self.G, self.K
-        return x[:G], x[G:G + K], x[G + K:].reshape(self.F, self.P)
 
 
 def _bounds(layout: _Layout, skeleton: Skeleton, length_bounds: np.ndarray,
@@ -244,42 +240,23 @@ def _bounds(layout: _Layout, skeleton: Skeleton, length_bounds: np.ndarray,
 
 
 class _Objective:
-    """Mean squared reprojection error and its exact gradient, in float64 torch."""
+    """Mean squared reprojection error of the normalised vector and its exact autograd gradient."""
 
-    def __init__(self, skeleton: Skeleton, cameras: CameraSet, uv: np.ndarray, layout: _Layout) -> None:
-        self.tree = KinematicTree(skeleton)
-        self.cameras = cameras.to_torch(F64)
+    def __init__(self, problem: ReprojectionProblem, layout: _Layout) -> None:
+        self.problem = problem
         self.layout = layout
-        observed = torch.tensor(np.swapaxes(uv, 1, 2), dtype=F64)  # (F, M, C, 2)
-        self.mask = torch.isfinite(observed[..., 0])
-        self.observed = torch.nan_to_num(observed)
+        self.mask = (problem.sqrt_w > 0)  # (F, M, C)
         self.count = int(self.mask.sum())
-        self.A = torch.as_tensor(layout.A, dtype=F64)
-        self.b = torch.as_tensor(layout.b, dtype=F64)
-        self.free = torch.as_tensor(layout.free_rotation)
-        self.n_bones = skeleton.n_bones
         self.evaluations = 0
 
-    def geometry(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(group lengths mm, offsets mm, root mm, rotations rad) from the normalised vector."""
-        lengths, free_offsets, poses = self.layout.split(x)
-        offsets = (self.A @ free_offsets + self.b).reshape(-1, 3)
-        root = poses[:, :3] * ROOT_SCALE_MM
-        flat = torch.zeros(poses.shape[0], self.n_bones * 3, dtype=F64)
-        flat = flat.index_copy(1, self.free, poses[:, 3:] * ROTATION_SCALE)
-        return lengths * LENGTH_SCALE_MM, offsets, root, flat.reshape(-1, self.n_bones, 3)
+    def split(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(global (G + K,), poses (F, P)) of the normalised vector."""
+        n_global = self.layout.G + self.layout.K
+        return x[:n_global], x[n_global:].reshape(self.layout.F, self.layout.P)
 
     def squared_errors(self, x: torch.Tensor) -> torch.Tensor:
         """(F, M, C) squared pixel distance of every observation (0 where unobserved)."""
-        return self.residuals(x).square().sum(-1)
-
-    def residuals(self, x: torch.Tensor) -> torch.Tensor:
-        """(F, M, C, 2) px projection minus observation, 0 where unobserved."""
-        lengths, offsets, root, rotations = self.geometry(x)
-        geo = self.tree.forward(root, rotations, self.tree.bone_lengths(lengths))
-        uv = project_torch(self.tree.markers(geo, offsets), self.cameras).uv_px
-        keep = self.mask[..., None] & torch.isfinite(uv)
-        return torch.where(keep, uv - self.observed, torch.zeros((), dtype=F64))
+        return self.problem.residuals(*self.split(x)).square().sum(-1)
 
     def __call__(self, x_np: np.ndarray) -> tuple[float, np.ndarray]:
         self.evaluations += 1
@@ -337,7 +314,9 @@ def learn_skeleton(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarray, u
     offset_bounds = skeleton.offset_bounds(weight_g)
     typical = np.clip(skeleton.typical_lengths(species, weight_g), length_bounds[:, 0], length_bounds[:, 1])
     layout = _Layout(skeleton, uv.shape[0], offset_bounds)
-    objective = _Objective(skeleton, cameras, uv, layout)
+    problem = ReprojectionProblem(skeleton, cameras, uv, None, layout.A, layout.b, layout.free_rotation,
+                                  Scales(LENGTH_SCALE_MM, ROOT_SCALE_MM, ROTATION_SCALE))
+    objective = _Objective(problem, layout)
     bounds = _bounds(layout, skeleton, length_bounds, offset_bounds)
 
     root, rotations, usable = initial_poses(skeleton, cameras, uv, None)
@@ -354,8 +333,6 @@ def learn_skeleton(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarray, u
 
     history: list[float] = []
     iterations = 0
-    problem = ReprojectionProblem(skeleton, cameras, uv, None, layout.A, layout.b, layout.free_rotation,
-                                  Scales(LENGTH_SCALE_MM, ROOT_SCALE_MM, ROTATION_SCALE))
     lower = np.array([-np.inf if lo is None else lo for lo, _ in bounds])
     upper = np.array([np.inf if hi is None else hi for _, hi in bounds])
     n_global = layout.G + layout.K
@@ -471,7 +448,7 @@ def learn_skeleton(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarray, u
 
     x = torch.as_tensor(final.x, dtype=F64)
     with torch.no_grad():
-        lengths, offsets, root_t, rotations_t = objective.geometry(x)
+        lengths, offsets, root_t, rotations_t = problem.decode(*objective.split(x))
         errors = torch.sqrt(objective.squared_errors(x)).numpy()
     errors = np.where(objective.mask.numpy(), errors, np.nan)
     return LearnedSkeleton(
