@@ -89,7 +89,7 @@ class PoseTrack:
 
 def fit_poses(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarray, uv: np.ndarray,
               confidence: np.ndarray, group_lengths: np.ndarray, marker_offsets: np.ndarray, *,
-              options: PoseFitOptions = PoseFitOptions(),
+              options: PoseFitOptions = PoseFitOptions(), limits: np.ndarray | None = None,
               progress: Callable[[int, int], None] | None = None) -> PoseTrack:
     """Fit every frame alone, each starting from the previous frame's pose.
 
@@ -105,6 +105,9 @@ def fit_poses(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarray, uv: np
         (G,) mm and (M, 3) mm: the learned animal.
     options
         See :class:`PoseFitOptions`.
+    limits
+        Optional (B, 3, 2) rad joint limits replacing the skeleton's (the ablations relax
+        them); infinite entries are unbounded.
     progress
         Called as ``progress(done, total)`` every 50 frames.
     """
@@ -125,7 +128,10 @@ def fit_poses(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarray, uv: np
                                   free, _SCALES)
     glob = np.asarray(group_lengths, dtype=float) / _SCALES.length_mm
     glob_bounds = np.stack([glob, glob], 1)
-    limits = skeleton.limits.reshape(-1, 2)[free] / _SCALES.rotation_rad
+    box = skeleton.limits if limits is None else np.asarray(limits, dtype=float)
+    if box.shape != skeleton.limits.shape:
+        raise ValueError(f"limits must have shape {skeleton.limits.shape}, got {box.shape}")
+    limits = box.reshape(-1, 2)[free] / _SCALES.rotation_rad
     pose_bounds = np.concatenate([np.full((3, 2), [-np.inf, np.inf]), limits], 0)
     pose_bounds = np.where(np.isfinite(pose_bounds), pose_bounds, np.array([-np.inf, np.inf]))
     root0, rot0, usable = initial_poses(skeleton, cameras, observed, weights)

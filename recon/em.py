@@ -1,0 +1,221 @@
+"""Expectation-maximisation of the smoother's noise parameters (acm-model.md section 6).
+
+E-step: the unscented filter and RTS smoother (:mod:`recon.unscented`). M-step, in closed
+form::
+
+    mu0 <- m^s_0,    V0 <- P^s_0
+    Q   <- mean_t E[(z_t - z_{t-1})(z_t - z_{t-1})^T]
+         = mean_t [ dm dm^T + P^s_t + P^s_{t-1} - C_t - C_t^T ],  dm = m^s_t - m^s_{t-1},
+           C_t = Cov(z_t, z_{t-1}) = P^s_t G_{t-1}^T
+    R_i <- mean over the frames where i is observed of E[(y_ti - h_i(z_t))^2],
+           z_t ~ N(m^s_t, P^s_t), by the cubature rule
+
+The expectation for ``Q`` is of a linear function of the pair ``(z_t, z_{t-1})``, for which
+the 4n-point cubature rule of the pair is exact; the closed form is that rule's value
+(a test checks both against each other and against Monte Carlo).
+
+Stopping: the reference's rule (mean relative change of mu0, diag V0, diag Q and diag R
+below 0.05, at most 100 iterations) or a relative log-likelihood tolerance. The marginal
+log-likelihood is recorded at every iteration.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import torch
+
+from lab.errors import NumericalError
+from recon.unscented import (
+    MeasurementFunction,
+    NoiseParameters,
+    SmootherResult,
+    cubature_points,
+    robust_cholesky,
+    smooth,
+    symmetrise,
+)
+
+log = logging.getLogger(__name__)
+
+StopRule = Literal["parameters", "likelihood"]
+#: progress(iteration, log-likelihood, mean relative parameter change)
+EMProgress = Callable[[int, float, float], None]
+#: Floor of the learned observation variances (normalised px^2; 1e-12 is ~ 1e-3 px).
+MIN_OBSERVATION_VARIANCE = 1e-12
+
+
+@dataclass(frozen=True)
+class EMOptions:
+    """Settings of :func:`expectation_maximisation`.
+
+    Attributes
+    ----------
+    stop
+        ``"parameters"``: the reference's rule, mean relative change of
+        (mu0, diag V0, diag Q, diag R) below ``parameter_tolerance``;
+        ``"likelihood"``: relative log-likelihood gain below ``likelihood_tolerance``.
+    parameter_tolerance
+        0.05, the reference's.
+    likelihood_tolerance
+        Relative change of the log-likelihood.
+    max_iterations
+        100, the reference's.
+    chunk_frames
+        Frames per batch in the M-step's sigma-point evaluation (bounds memory).
+    """
+
+    stop: StopRule = "parameters"
+    parameter_tolerance: float = 0.05
+    likelihood_tolerance: float = 1e-4
+    max_iterations: int = 100
+    chunk_frames: int = 200
+
+
+@dataclass(frozen=True, eq=False)
+class EMResult:
+    """Learned parameters and the final smoothing pass with them.
+
+    Attributes
+    ----------
+    parameters
+        The learned mu0, V0, Q, R.
+    smoothed
+        The smoothing pass with ``parameters`` (the output to use).
+    log_likelihood
+        (iterations + 1,) the marginal log-likelihood of the parameters of each E-step: entry
+        k is that of the parameters after k M-steps (the last is the final pass).
+    parameter_change
+        (iterations,) the mean relative parameter change of each M-step.
+    iterations
+        Number of M-steps done.
+    converged
+        Whether the stopping rule was met before ``max_iterations``.
+    wall_time_s
+        Time of the whole EM, final pass included.
+    """
+
+    parameters: NoiseParameters
+    smoothed: SmootherResult
+    log_likelihood: np.ndarray
+    parameter_change: np.ndarray
+    iterations: int
+    converged: bool
+    wall_time_s: float
+
+
+def transition_covariance_update(smoothed: SmootherResult) -> torch.Tensor:
+    """The M-step's ``Q``: mean over t = 1..T of ``E[(z_t - z_{t-1})(z_t - z_{t-1})^T]``, (n, n)."""
+    dm = smoothed.mean[1:] - smoothed.mean[:-1]
+    c = smoothed.cross_covariance
+    total = (dm.T @ dm + smoothed.covariance[1:].sum(0) + smoothed.covariance[:-1].sum(0)
+             - c.sum(0) - c.sum(0).T)
+    return symmetrise(total / dm.shape[0])
+
+
+def observation_variance_update(measure: MeasurementFunction, smoothed: SmootherResult, observations: torch.Tensor,
+                                observed: torch.Tensor, previous: torch.Tensor, chunk_frames: int = 200
+                                ) -> torch.Tensor:
+    """The M-step's diagonal ``R`` by the cubature rule over ``N(m^s_t, P^s_t)``, (d,).
+
+    Entries never observed keep their ``previous`` value.
+    """
+    T, d = observations.shape
+    mask = torch.as_tensor(observed, dtype=torch.bool)
+    y = torch.where(mask, torch.as_tensor(observations, dtype=torch.float64), 0.0)
+    total = torch.zeros(d, dtype=torch.float64)
+    counted = torch.zeros(T, d, dtype=torch.bool)
+    for start in range(0, T, chunk_frames):
+        stop = min(T, start + chunk_frames)
+        mean = smoothed.mean[1 + start:1 + stop]
+        factor, _ = robust_cholesky(symmetrise(smoothed.covariance[1 + start:1 + stop]), "M-step (R)")
+        points = cubature_points(mean, factor)                             # (k, 2n, n)
+        k, p2, n = points.shape
+        predicted = measure(points.reshape(k * p2, n)).reshape(k, p2, d)
+        squared = (y[start:stop, None, :] - predicted) ** 2
+        usable = mask[start:stop] & torch.isfinite(predicted).all(1)      # (k, d)
+        counted[start:stop] = usable
+        total += torch.where(usable[:, None, :], squared, 0.0).mean(1).sum(0)
+    counts = counted.sum(0)
+    updated = torch.where(counts > 0, total / counts.clamp_min(1), previous)
+    return updated.clamp_min(MIN_OBSERVATION_VARIANCE)
+
+
+def maximise(measure: MeasurementFunction, smoothed: SmootherResult, observations: torch.Tensor,
+             observed: torch.Tensor, previous: NoiseParameters, chunk_frames: int = 200) -> NoiseParameters:
+    """One closed-form M-step."""
+    return NoiseParameters.create(
+        smoothed.mean[0], symmetrise(smoothed.covariance[0]), transition_covariance_update(smoothed),
+        observation_variance_update(measure, smoothed, observations, observed, previous.observation_variance,
+                                    chunk_frames))
+
+
+def relative_parameter_change(old: NoiseParameters, new: NoiseParameters) -> float:
+    """The reference's convergence measure: mean of |new - old| / |old| over mu0, diag V0,
+    diag Q and diag R (entries with old = 0 are skipped)."""
+    def diag(a: torch.Tensor) -> torch.Tensor:
+        return torch.diagonal(a)
+
+    old_values = torch.cat([old.initial_mean, diag(old.initial_covariance), diag(old.transition_covariance),
+                            old.observation_variance])
+    new_values = torch.cat([new.initial_mean, diag(new.initial_covariance), diag(new.transition_covariance),
+                            new.observation_variance])
+    keep = old_values != 0
+    return float(((new_values[keep] - old_values[keep]).abs() / old_values[keep].abs()).mean())
+
+
+def expectation_maximisation(measure: MeasurementFunction, observations: torch.Tensor, observed: torch.Tensor,
+                             initial: NoiseParameters, options: EMOptions = EMOptions(),
+                             progress: EMProgress | None = None) -> EMResult:
+    """Learn mu0, V0, Q, R by EM, then smooth once more with them.
+
+    Parameters
+    ----------
+    measure
+        ``h``: (N, n) -> (N, d).
+    observations, observed
+        (T, d) values and bool mask.
+    initial
+        Starting parameters (e.g. :meth:`NoiseParameters.isotropic`).
+    options
+        See :class:`EMOptions`.
+    progress
+        Called after every M-step.
+    """
+    started = time.perf_counter()
+    y = torch.as_tensor(observations, dtype=torch.float64)
+    mask = torch.as_tensor(observed, dtype=torch.bool)
+    parameters = initial
+    smoothed = smooth(measure, y, mask, parameters)
+    likelihoods = [smoothed.log_likelihood]
+    changes: list[float] = []
+    converged = False
+    for iteration in range(1, options.max_iterations + 1):
+        updated = maximise(measure, smoothed, y, mask, parameters, options.chunk_frames)
+        change = relative_parameter_change(parameters, updated)
+        parameters = updated
+        smoothed = smooth(measure, y, mask, parameters)
+        likelihoods.append(smoothed.log_likelihood)
+        changes.append(change)
+        if not math.isfinite(likelihoods[-1]):
+            raise NumericalError(f"EM iteration {iteration}: the log-likelihood is not finite")
+        log.info("EM iteration %d: log-likelihood %.3f, mean relative parameter change %.4f", iteration,
+                 likelihoods[-1], change)
+        if progress is not None:
+            progress(iteration, likelihoods[-1], change)
+        if options.stop == "parameters":
+            done = change < options.parameter_tolerance
+        else:
+            done = abs(likelihoods[-1] - likelihoods[-2]) <= options.likelihood_tolerance * abs(likelihoods[-2])
+        if done:
+            converged = True
+            break
+    return EMResult(parameters=parameters, smoothed=smoothed, log_likelihood=np.array(likelihoods),
+                    parameter_change=np.array(changes), iterations=len(changes), converged=converged,
+                    wall_time_s=time.perf_counter() - started)

@@ -1,0 +1,117 @@
+"""The smoother's measurement function: latent state -> normalised 2D marker positions.
+
+``h(z)`` (acm-model.md section 6) maps a latent state through the erf-mapped joint limits
+(:class:`~recon.latent.PoseSpace`), forward kinematics with the learned bone lengths and
+marker offsets, and the camera projection, to image positions in normalised pixel units
+``u / (W/2) - 1``, ``v / (H/2) - 1`` (W, H each camera's image size). The observation
+vector of one frame is the flattened (camera, marker, xy) array, ``d = 2 C M`` entries.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from recon.camera import CameraSet, CameraTensors, project_torch
+from recon.kinematics import KinematicTree, PoseGeometry
+from recon.latent import PoseSpace
+
+F64 = torch.float64
+
+
+@dataclass(frozen=True, eq=False)
+class MarkerObservationModel:
+    """``h(z)`` for one learned animal seen by one camera rig. Build with :meth:`create`.
+
+    Attributes
+    ----------
+    space
+        The latent state <-> pose mapping (it carries the limits of the variant).
+    cameras
+        The rig; the camera axis of the observations follows it.
+    group_lengths
+        (G,) mm.
+    marker_offsets
+        (M, 3) mm.
+    """
+
+    space: PoseSpace
+    cameras: CameraSet
+    group_lengths: np.ndarray
+    marker_offsets: np.ndarray
+    _tree: KinematicTree
+    _bone_lengths: torch.Tensor
+    _offsets: torch.Tensor
+    _camera_tensors: CameraTensors
+    _half_size: torch.Tensor
+
+    @classmethod
+    def create(cls, space: PoseSpace, cameras: CameraSet, group_lengths: np.ndarray,
+               marker_offsets: np.ndarray) -> MarkerObservationModel:
+        """Build the model.
+
+        Parameters
+        ----------
+        space
+            Pose space of the skeleton (with the variant's limits).
+        cameras
+            The cameras.
+        group_lengths, marker_offsets
+            (G,) and (M, 3) mm: the learned animal.
+        """
+        skeleton = space.skeleton
+        lengths = np.array(group_lengths, dtype=float)
+        offsets = np.array(marker_offsets, dtype=float)
+        if lengths.shape != (len(skeleton.length_groups),) or offsets.shape != (skeleton.n_markers, 3):
+            raise ValueError(f"expected lengths ({len(skeleton.length_groups)},) and offsets "
+                             f"({skeleton.n_markers}, 3); got {lengths.shape} and {offsets.shape}")
+        if not (np.isfinite(lengths).all() and np.isfinite(offsets).all()):
+            raise ValueError("lengths and offsets must be finite")
+        tree = KinematicTree(skeleton)
+        half = torch.tensor([[c.image_size[0] / 2.0, c.image_size[1] / 2.0] for c in cameras], dtype=F64)
+        for a in (lengths, offsets):
+            a.setflags(write=False)
+        return cls(space, cameras, lengths, offsets, tree, tree.bone_lengths(torch.tensor(lengths, dtype=F64)),
+                   torch.tensor(offsets, dtype=F64), cameras.to_torch(F64), half)
+
+    # ------------------------------------------------------------------------------------
+    @property
+    def n_state(self) -> int:
+        return self.space.n_state
+
+    @property
+    def observation_shape(self) -> tuple[int, int, int]:
+        """(C, M, 2)."""
+        return (len(self.cameras), self.space.skeleton.n_markers, 2)
+
+    @property
+    def n_observations(self) -> int:
+        c, m, k = self.observation_shape
+        return c * m * k
+
+    def normalise(self, uv_px: np.ndarray | torch.Tensor) -> torch.Tensor:
+        """(..., C, M, 2) px -> normalised units ``u/(W/2) - 1``."""
+        uv = uv_px if isinstance(uv_px, torch.Tensor) else torch.tensor(np.asarray(uv_px, dtype=float))
+        return uv.to(F64) / self._half_size[:, None, :] - 1.0
+
+    def to_pixels(self, normalised: torch.Tensor) -> torch.Tensor:
+        """(..., C, M, 2) normalised units -> px."""
+        return (normalised + 1.0) * self._half_size[:, None, :]
+
+    def geometry(self, z: torch.Tensor) -> tuple[PoseGeometry, torch.Tensor]:
+        """Joints/bone frames and (..., M, 3) marker positions (mm) of (..., n) states."""
+        root, rotations = self.space.to_pose(z)
+        geometry = self._tree.forward(root, rotations, self._bone_lengths)
+        return geometry, self._tree.markers(geometry, self._offsets)
+
+    def project_markers(self, markers_mm: torch.Tensor) -> torch.Tensor:
+        """(..., M, 3) mm -> (..., C, M, 2) normalised image positions (NaN behind a camera)."""
+        uv = project_torch(markers_mm, self._camera_tensors).uv_px      # (..., M, C, 2)
+        return uv.transpose(-2, -3) / self._half_size[:, None, :] - 1.0
+
+    def __call__(self, z: torch.Tensor) -> torch.Tensor:
+        """``h``: (N, n) states -> (N, d) flattened normalised (camera, marker, xy) positions."""
+        _, markers = self.geometry(z)
+        return self.project_markers(markers).reshape(z.shape[:-1] + (self.n_observations,))

@@ -1,0 +1,438 @@
+"""3D pose reconstruction of a detections run: the ACM and the paper's ablations, one code path.
+
+Variants (acm-model.md section 6):
+
+``acm``
+    Joint angle limits (erf-mapped latent state) + temporal model: the unscented RTS smoother
+    with EM-learned noise (:mod:`recon.unscented`, :mod:`recon.em`).
+``temporal``
+    The smoother with every joint limit relaxed to +-180 degrees.
+``joint-angle``
+    Limits, no temporal model: each frame fitted alone, starting from the previous frame
+    (:func:`recon.posefit.fit_poses`).
+``naive``
+    Neither: the per-frame fit with limits relaxed to +-180 degrees.
+``surface``
+    No skeleton: every marker triangulated from its confident detections (linear DLT).
+
+Recordings are processed in segments (``segment_frames`` each, overlapping by
+``overlap_frames`` on both sides; each segment keeps the frames it owns, away from its
+edges), so memory stays bounded and a segment that fails is reported without losing the
+others. The temporal variants learn their noise per segment.
+
+Uncertainty: the per-joint and per-angle standard deviations of the smoothing posterior are
+computed with the 2n cubature points of ``N(m^s_t, P^s_t)`` pushed through forward
+kinematics (exact for the mean and covariance of a linear map, third-order accurate
+otherwise); the per-frame variants have none (NaN).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import torch
+
+from lab.errors import InputDataError, LabError
+from recon.camera import CameraSet, project
+from recon.em import EMOptions, expectation_maximisation
+from recon.latent import PoseSpace
+from recon.measurement import MarkerObservationModel
+from recon.posefit import PoseFitOptions, fit_poses
+from recon.skeleton import Skeleton
+from recon.triangulation import triangulate
+from recon.unscented import NoiseParameters, cubature_points, robust_cholesky, symmetrise
+
+log = logging.getLogger(__name__)
+
+Variant = Literal["acm", "temporal", "joint-angle", "naive", "surface"]
+VARIANTS: tuple[str, ...] = ("acm", "temporal", "joint-angle", "naive", "surface")
+TEMPORAL_VARIANTS = ("acm", "temporal")
+#: progress(stage, done, total)
+ReconstructionProgress = Callable[[str, int, int], None]
+F64 = torch.float64
+
+
+@dataclass(frozen=True)
+class ReconstructionOptions:
+    """Settings of :func:`reconstruct`.
+
+    Attributes
+    ----------
+    variant
+        One of :data:`VARIANTS`.
+    confidence_threshold
+        Detections count when finite and more confident than this (0.9, the ACM's rule).
+    em
+        EM settings (stop rule, tolerances, iteration cap).
+    initial_variance
+        ``V0 = Q = R = initial_variance * I`` at the start of EM (1e-4, normalised units).
+    segment_frames, overlap_frames
+        Frames each segment owns, and the extra frames it is given on each side.
+    uncertainty_chunk
+        Frames per batch when pushing sigma points through forward kinematics.
+    """
+
+    variant: Variant = "acm"
+    confidence_threshold: float = 0.9
+    em: EMOptions = field(default_factory=EMOptions)
+    initial_variance: float = 1e-4
+    segment_frames: int = 5000
+    overlap_frames: int = 100
+    uncertainty_chunk: int = 250
+
+    def __post_init__(self) -> None:
+        if self.variant not in VARIANTS:
+            raise ValueError(f"variant must be one of {', '.join(VARIANTS)}; got {self.variant!r}")
+        if self.segment_frames < 2 or self.overlap_frames < 0:
+            raise ValueError("segment_frames must be >= 2 and overlap_frames >= 0")
+
+
+@dataclass(frozen=True, eq=False)
+class SegmentResult:
+    """The reconstruction of the frames one segment owns (``k = stop - start`` frames).
+
+    Attributes
+    ----------
+    start, stop
+        Frame positions (into the input arrays) this segment owns.
+    state_mean, state_covariance
+        (k, n) and (k, n, n) smoothed latent state (normalised units); NaN for the
+        per-frame variants' covariance and for the surface model.
+    joints, joint_std
+        (k, J, 3) mm, arena frame: forward kinematics of the state mean, and the posterior
+        standard deviation of each coordinate (NaN where not available).
+    markers
+        (k, M, 3) mm.
+    rotations, rotation_std
+        (k, B, 3) rad: the Rodrigues joint angles of the mean and their standard deviation.
+    reprojected_px
+        (k, C, M, 2) px, the markers projected into each camera.
+    noise
+        The EM-learned parameters (temporal variants), else None.
+    observed_dimensions
+        (d,) bool: which observation entries were ever observed in the segment (R's entries
+        for the others keep their initial value).
+    log_likelihood, parameter_change
+        EM traces (empty for the per-frame variants).
+    iterations, converged
+        EM's.
+    wall_time_s
+        Time of this segment.
+    error
+        None, or why this segment failed (its arrays are then NaN).
+    """
+
+    start: int
+    stop: int
+    state_mean: np.ndarray
+    state_covariance: np.ndarray
+    joints: np.ndarray
+    joint_std: np.ndarray
+    markers: np.ndarray
+    rotations: np.ndarray
+    rotation_std: np.ndarray
+    reprojected_px: np.ndarray
+    noise: NoiseParameters | None
+    observed_dimensions: np.ndarray
+    log_likelihood: np.ndarray
+    parameter_change: np.ndarray
+    iterations: int
+    converged: bool
+    wall_time_s: float
+    error: str | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class Reconstruction:
+    """A whole reconstruction held in memory (:func:`reconstruct`); arrays as in
+    :class:`SegmentResult`, over all ``T`` frames.
+
+    Attributes
+    ----------
+    variant
+        The variant used.
+    frames
+        (T,) frame indices.
+    segments
+        The per-segment results (their arrays are the slices of the arrays here).
+    """
+
+    variant: str
+    frames: np.ndarray
+    state_mean: np.ndarray
+    state_covariance: np.ndarray
+    joints: np.ndarray
+    joint_std: np.ndarray
+    markers: np.ndarray
+    rotations: np.ndarray
+    rotation_std: np.ndarray
+    reprojected_px: np.ndarray
+    segments: tuple[SegmentResult, ...]
+
+    @property
+    def wall_time_s(self) -> float:
+        return float(sum(s.wall_time_s for s in self.segments))
+
+
+def variant_limits(skeleton: Skeleton, variant: str) -> np.ndarray:
+    """(B, 3, 2) rad: the skeleton's limits, or every bounded one relaxed to +-pi."""
+    limits = np.array(skeleton.limits, dtype=float)
+    if variant in ("temporal", "naive"):
+        bounded = np.isfinite(limits[..., 0]) & np.isfinite(limits[..., 1])
+        limits[bounded] = [-math.pi, math.pi]
+    return limits
+
+
+def plan_segments(n_frames: int, segment_frames: int, overlap_frames: int) -> list[tuple[int, int, int, int]]:
+    """Segments as (owned start, owned stop, processed start, processed stop) positions."""
+    plan = []
+    for start in range(0, n_frames, segment_frames):
+        stop = min(n_frames, start + segment_frames)
+        if plan and stop - start < max(2, segment_frames // 4):      # a short tail joins the last one
+            s0, _, p0, _ = plan.pop()
+            plan.append((s0, stop, p0, stop))
+            continue
+        plan.append((start, stop, max(0, start - overlap_frames), min(n_frames, stop + overlap_frames)))
+    return plan
+
+
+def _check_inputs(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarray, uv: np.ndarray,
+                  confidence: np.ndarray) -> None:
+    shape = (len(frames), len(cameras), skeleton.n_markers)
+    if uv.shape != shape + (2,) or confidence.shape != shape:
+        raise InputDataError(f"detections: expected uv {shape + (2,)} and confidence {shape} (frame, camera, "
+                             f"marker); got {uv.shape} and {confidence.shape}")
+    if len(cameras) < 2:
+        raise InputDataError(f"detections: reconstruction needs at least two cameras; got {len(cameras)}")
+    if len(frames) < 2:
+        raise InputDataError(f"detections: reconstruction needs at least two frames; got {len(frames)}")
+
+
+def _sigma_point_statistics(model: MarkerObservationModel, mean: torch.Tensor, covariance: torch.Tensor,
+                            chunk: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-frame standard deviations of joint coordinates and of rotations, by the cubature rule."""
+    k = mean.shape[0]
+    joint_std = np.empty((k, model.space.skeleton.n_joints, 3))
+    rotation_std = np.empty((k, model.space.skeleton.n_bones, 3))
+    with torch.no_grad():
+        for a in range(0, k, chunk):
+            b = min(k, a + chunk)
+            factor, _ = robust_cholesky(symmetrise(covariance[a:b]), "posterior sigma points")
+            points = cubature_points(mean[a:b], factor)                 # (c, 2n, n)
+            geometry, _ = model.geometry(points)
+            _, rotations = model.space.to_pose(points)
+            joint_std[a:b] = geometry.joints.std(dim=1, correction=0).numpy()
+            rotation_std[a:b] = rotations.std(dim=1, correction=0).numpy()
+    return joint_std, rotation_std
+
+
+def _nan_segment(skeleton: Skeleton, n_cameras: int, n_state: int, start: int, stop: int, d: int,
+                 wall: float, error: str) -> SegmentResult:
+    k = stop - start
+    nan = np.full
+    return SegmentResult(start, stop, nan((k, n_state), np.nan), nan((k, n_state, n_state), np.nan),
+                         nan((k, skeleton.n_joints, 3), np.nan), nan((k, skeleton.n_joints, 3), np.nan),
+                         nan((k, skeleton.n_markers, 3), np.nan), nan((k, skeleton.n_bones, 3), np.nan),
+                         nan((k, skeleton.n_bones, 3), np.nan), nan((k, n_cameras, skeleton.n_markers, 2), np.nan),
+                         None, np.zeros(d, dtype=bool), np.zeros(0), np.zeros(0), 0, False, wall, error)
+
+
+class _SegmentProblem:
+    """The data of one segment and the model of the variant."""
+
+    def __init__(self, skeleton: Skeleton, cameras: CameraSet, uv: np.ndarray, valid: np.ndarray,
+                 group_lengths: np.ndarray, marker_offsets: np.ndarray, variant: str) -> None:
+        self.skeleton, self.cameras, self.variant = skeleton, cameras, variant
+        self.limits = variant_limits(skeleton, variant)
+        self.space = PoseSpace.create(skeleton, self.limits)
+        self.model = MarkerObservationModel.create(self.space, cameras, group_lengths, marker_offsets)
+        self.uv, self.valid = uv, valid
+        self.group_lengths, self.marker_offsets = group_lengths, marker_offsets
+
+    def per_frame_fit(self, options: ReconstructionOptions):
+        confidence = self.valid.astype(float)          # validity already decided by the threshold
+        return fit_poses(self.skeleton, self.cameras, np.arange(len(self.uv)), self.uv, confidence,
+                         self.group_lengths, self.marker_offsets,
+                         options=PoseFitOptions(confidence_threshold=0.5), limits=self.limits)
+
+
+def _finish(problem: _SegmentProblem, owned: slice, mean: torch.Tensor, covariance: torch.Tensor | None,
+            options: ReconstructionOptions) -> dict[str, np.ndarray]:
+    model = problem.model
+    m = mean[owned]
+    with torch.no_grad():
+        geometry, markers = model.geometry(m)
+        _, rotations = model.space.to_pose(m)
+    markers_np = markers.numpy()
+    out = {"state_mean": m.numpy(), "joints": geometry.joints.numpy(), "markers": markers_np,
+           "rotations": rotations.numpy(),
+           "reprojected_px": project(markers_np, problem.cameras).transpose(0, 2, 1, 3)}
+    if covariance is None:
+        k, n = m.shape
+        out["state_covariance"] = np.full((k, n, n), np.nan)
+        out["joint_std"] = np.full(out["joints"].shape, np.nan)
+        out["rotation_std"] = np.full(out["rotations"].shape, np.nan)
+    else:
+        c = covariance[owned]
+        out["state_covariance"] = c.numpy()
+        out["joint_std"], out["rotation_std"] = _sigma_point_statistics(model, m, c, options.uncertainty_chunk)
+    return out
+
+
+def _temporal_segment(problem: _SegmentProblem, owned: slice, options: ReconstructionOptions,
+                      progress: ReconstructionProgress | None) -> dict:
+    model = problem.model
+    T = len(problem.uv)
+    y = model.normalise(problem.uv).reshape(T, -1)
+    observed = torch.as_tensor(np.repeat(problem.valid[..., None], 2, axis=-1).reshape(T, -1))
+    keep = observed.any(0)
+    if not bool(keep.any()):
+        raise InputDataError("no confident detection in these frames")
+    keep_index = torch.nonzero(keep)[:, 0]
+
+    def measure(z: torch.Tensor) -> torch.Tensor:
+        return model(z)[:, keep_index]
+
+    # mu0 from the per-frame fit of the first frame with enough observations
+    counts = problem.valid.sum(axis=(1, 2))
+    enough = counts >= PoseFitOptions().min_observations
+    first = int(np.argmax(enough)) if enough.any() else int(np.argmax(counts))
+    start_fit = fit_poses(problem.skeleton, problem.cameras, np.arange(1), problem.uv[first:first + 1],
+                          problem.valid[first:first + 1].astype(float), problem.group_lengths,
+                          problem.marker_offsets, options=PoseFitOptions(confidence_threshold=0.5, max_iterations=50),
+                          limits=problem.limits)
+    mu0 = problem.space.from_pose(torch.tensor(start_fit.root_position[0]), torch.tensor(start_fit.rotations[0]))
+    initial = NoiseParameters.isotropic(mu0, int(keep.sum()), options.initial_variance)
+
+    def em_progress(iteration: int, ll: float, change: float) -> None:
+        if progress is not None:
+            progress("EM", iteration, options.em.max_iterations)
+
+    with torch.no_grad():
+        result = expectation_maximisation(measure, y[:, keep_index], observed[:, keep_index], initial, options.em,
+                                          em_progress)
+    smoothed = result.smoothed
+    out = _finish(problem, owned, smoothed.mean[1:], smoothed.covariance[1:], options)
+    full_r = torch.full((model.n_observations,), options.initial_variance, dtype=F64)
+    full_r[keep_index] = result.parameters.observation_variance
+    noise = NoiseParameters.create(result.parameters.initial_mean, result.parameters.initial_covariance,
+                                   result.parameters.transition_covariance, full_r)
+    out.update(noise=noise, observed_dimensions=keep.numpy(), log_likelihood=result.log_likelihood,
+               parameter_change=result.parameter_change, iterations=result.iterations,
+               converged=result.converged)
+    if result.smoothed.filtered.dropped_entries:
+        log.warning("%d observations were dropped (sigma points behind a camera)",
+                    result.smoothed.filtered.dropped_entries)
+    return out
+
+
+def _per_frame_segment(problem: _SegmentProblem, owned: slice, options: ReconstructionOptions) -> dict:
+    track = problem.per_frame_fit(options)
+    z = problem.space.from_pose(torch.tensor(track.root_position), torch.tensor(track.rotations), clamp=1.0)
+    out = _finish(problem, owned, z, None, options)
+    # keep the fitted pose itself (from_pose's erfinv saturates exactly at a limit)
+    out["joints"] = track.joints[owned]
+    out["markers"] = track.markers[owned]
+    out["rotations"] = track.rotations[owned]
+    out["reprojected_px"] = project(track.markers[owned], problem.cameras).transpose(0, 2, 1, 3)
+    return out
+
+
+def _surface_segment(problem: _SegmentProblem, owned: slice) -> dict:
+    uv = np.where(problem.valid[..., None], problem.uv, np.nan)[owned]          # (k, C, M, 2)
+    markers = triangulate(uv.transpose(0, 2, 1, 3), problem.cameras)            # (k, M, 3)
+    k = markers.shape[0]
+    sk = problem.skeleton
+    n = problem.space.n_state
+    return {"state_mean": np.full((k, n), np.nan), "state_covariance": np.full((k, n, n), np.nan),
+            "joints": np.full((k, sk.n_joints, 3), np.nan), "joint_std": np.full((k, sk.n_joints, 3), np.nan),
+            "markers": markers, "rotations": np.full((k, sk.n_bones, 3), np.nan),
+            "rotation_std": np.full((k, sk.n_bones, 3), np.nan),
+            "reprojected_px": project(markers, problem.cameras).transpose(0, 2, 1, 3)}
+
+
+def iter_segments(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarray, uv: np.ndarray,
+                  confidence: np.ndarray, group_lengths: np.ndarray, marker_offsets: np.ndarray, *,
+                  options: ReconstructionOptions = ReconstructionOptions(),
+                  progress: ReconstructionProgress | None = None) -> Iterator[SegmentResult]:
+    """Reconstruct segment by segment (bounded memory); see :func:`reconstruct`.
+
+    A segment that fails (a numerical failure, or no confident detection in it) is yielded
+    with NaN arrays and its ``error`` set; the others are unaffected.
+    """
+    frames = np.asarray(frames)
+    uv = np.asarray(uv, dtype=float)
+    confidence = np.asarray(confidence, dtype=float)
+    _check_inputs(skeleton, cameras, frames, uv, confidence)
+    valid = np.isfinite(uv).all(-1) & (confidence > options.confidence_threshold)
+    if not valid.any():
+        raise InputDataError(f"detections: no detection is finite and more confident than "
+                             f"{options.confidence_threshold:g} in the {len(frames)} frames asked for")
+    plan = plan_segments(len(frames), options.segment_frames, options.overlap_frames)
+    n_state = PoseSpace.create(skeleton).n_state
+    d = 2 * len(cameras) * skeleton.n_markers
+    for index, (start, stop, p0, p1) in enumerate(plan):
+        began = time.perf_counter()
+        owned = slice(start - p0, stop - p0)
+        if progress is not None:
+            progress("segment", index, len(plan))
+        try:
+            problem = _SegmentProblem(skeleton, cameras, uv[p0:p1], valid[p0:p1], group_lengths, marker_offsets,
+                                      options.variant)
+            if options.variant in TEMPORAL_VARIANTS:
+                parts = _temporal_segment(problem, owned, options, progress)
+            elif options.variant == "surface":
+                parts = _surface_segment(problem, owned)
+            else:
+                parts = _per_frame_segment(problem, owned, options)
+        except (LabError, torch.linalg.LinAlgError) as error:
+            message = f"frames {frames[start]}-{frames[stop - 1]}: {error}"
+            log.error("segment %d of %d failed: %s", index + 1, len(plan), message)
+            yield _nan_segment(skeleton, len(cameras), n_state, start, stop, d, time.perf_counter() - began, message)
+            continue
+        defaults = {"noise": None, "observed_dimensions": np.zeros(d, dtype=bool), "log_likelihood": np.zeros(0),
+                    "parameter_change": np.zeros(0), "iterations": 0, "converged": False}
+        defaults.update(parts)
+        yield SegmentResult(start=start, stop=stop, wall_time_s=time.perf_counter() - began, **defaults)
+    if progress is not None:
+        progress("segment", len(plan), len(plan))
+
+
+def reconstruct(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarray, uv: np.ndarray,
+                confidence: np.ndarray, group_lengths: np.ndarray, marker_offsets: np.ndarray, *,
+                options: ReconstructionOptions = ReconstructionOptions(),
+                progress: ReconstructionProgress | None = None) -> Reconstruction:
+    """Reconstruct the 3D pose of every frame of a detections run, in memory.
+
+    Parameters
+    ----------
+    skeleton, cameras
+        The skeleton definition and the calibrated rig (camera axis of ``uv`` follows it).
+    frames
+        (T,) frame indices (consecutive frames, or every k-th for a coarser time step).
+    uv, confidence
+        (T, C, M, 2) px and (T, C, M) detections, markers in the skeleton's order.
+    group_lengths, marker_offsets
+        (G,) and (M, 3) mm: the learned animal (:mod:`recon.learn`).
+    options
+        See :class:`ReconstructionOptions`.
+    progress
+        Called as ``progress(stage, done, total)``.
+
+    Returns
+    -------
+    Reconstruction
+    """
+    segments = list(iter_segments(skeleton, cameras, frames, uv, confidence, group_lengths, marker_offsets,
+                                  options=options, progress=progress))
+    fields = ("state_mean", "state_covariance", "joints", "joint_std", "markers", "rotations", "rotation_std",
+              "reprojected_px")
+    arrays = {f: np.concatenate([getattr(s, f) for s in segments], 0) for f in fields}
+    return Reconstruction(variant=options.variant, frames=np.asarray(frames), segments=tuple(segments), **arrays)
+

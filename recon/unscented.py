@@ -1,0 +1,351 @@
+"""The unscented (cubature) Kalman filter and the exact RTS smoother of a random walk.
+
+acm-model.md section 6. The state model is a random walk with a full transition
+covariance and a diagonal observation covariance::
+
+    z_0 ~ N(mu0, V0)                  (the prior state, one step before the first frame)
+    z_t = z_{t-1} + e_t,   e_t ~ N(0, Q)              t = 1 ... T
+    y_t = h(z_t) + d_t,    d_t ~ N(0, diag(R))        only the observed entries of y_t
+
+Sigma points are the cubature rule (alpha = 1, beta = 0, kappa = 0): the centre point has
+weight 0 in the mean and the covariance, so only the ``2n`` points ``m +- sqrt(n) L e_i``
+(``L`` the Cholesky factor of the predicted covariance, redrawn at every step) are
+evaluated.
+
+The update never forms or inverts the innovation covariance ``S = Y Y^T + R`` (rank
+``2n`` plus a diagonal, up to a few hundred rows). With the centred, weighted sigma-point
+deviations ``X`` (n, 2n) and ``Y`` (d, 2n), ``X X^T`` is the predicted covariance and the
+Woodbury identity gives, with ``Ys = R^-1/2 Y``, ``M = I + Ys^T Ys`` (2n, 2n)::
+
+    m_t = m_t^- + X M^-1 Ys^T R^-1/2 (y - y_hat)
+    P_t = X M^-1 X^T                                   (positive semi-definite by construction)
+    log N(y; y_hat, S) = -1/2 (d log 2 pi + sum log R + log det M + r^T S^-1 r)
+
+Unobserved entries are handled by masking: their rows of ``Ys`` and of the residual are
+zero, which is exactly the same as dropping them (they add nothing to ``M`` or to the
+quadratic form, and are not counted in ``d`` or ``sum log R``). A frame without any
+observation is a pure prediction.
+
+All tensors are torch float64; no Python loop runs over sigma points or state entries, only
+over time steps (the filter is sequential by nature). The smoother's gains are computed for
+all steps at once.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+
+from lab.errors import NumericalError
+
+log = logging.getLogger(__name__)
+
+#: h: (N, n) states -> (N, d) predicted observations.
+MeasurementFunction = Callable[[torch.Tensor], torch.Tensor]
+
+_LOG_2PI = math.log(2.0 * math.pi)
+#: Smallest jitter (relative to the mean diagonal) tried when a Cholesky factorisation fails.
+JITTER_START = 1e-12
+#: Largest jitter tried before giving up (relative to the mean diagonal).
+JITTER_MAX = 1e-4
+
+
+@dataclass(frozen=True, eq=False)
+class NoiseParameters:
+    """The parameters learned by EM, in normalised state and observation units.
+
+    Attributes
+    ----------
+    initial_mean
+        (n,) ``mu0``, the mean of the prior state 0.
+    initial_covariance
+        (n, n) ``V0``.
+    transition_covariance
+        (n, n) ``Q``, full.
+    observation_variance
+        (d,) the diagonal of ``R``.
+    """
+
+    initial_mean: torch.Tensor
+    initial_covariance: torch.Tensor
+    transition_covariance: torch.Tensor
+    observation_variance: torch.Tensor
+
+    @classmethod
+    def create(cls, initial_mean: torch.Tensor, initial_covariance: torch.Tensor,
+               transition_covariance: torch.Tensor, observation_variance: torch.Tensor) -> NoiseParameters:
+        """Check shapes and finiteness and return float64 copies."""
+        mu0 = torch.as_tensor(initial_mean, dtype=torch.float64).clone()
+        n = mu0.shape[-1] if mu0.ndim == 1 else -1
+        v0 = torch.as_tensor(initial_covariance, dtype=torch.float64).clone()
+        q = torch.as_tensor(transition_covariance, dtype=torch.float64).clone()
+        r = torch.as_tensor(observation_variance, dtype=torch.float64).clone()
+        if mu0.ndim != 1 or v0.shape != (n, n) or q.shape != (n, n) or r.ndim != 1:
+            raise ValueError(f"expected mu0 (n,), V0 (n, n), Q (n, n), R (d,); got {tuple(mu0.shape)}, "
+                             f"{tuple(v0.shape)}, {tuple(q.shape)}, {tuple(r.shape)}")
+        for name, value in (("mu0", mu0), ("V0", v0), ("Q", q), ("R", r)):
+            if not bool(torch.isfinite(value).all()):
+                raise NumericalError(f"noise parameter {name} has non-finite entries")
+        if bool((r <= 0).any()):
+            raise NumericalError("observation variances R must be positive")
+        return cls(mu0, v0, q, r)
+
+    @classmethod
+    def isotropic(cls, initial_mean: torch.Tensor, n_observations: int, variance: float = 1e-4) -> NoiseParameters:
+        """``V0 = Q = variance * I`` and ``R = variance`` (the ACM's start: 1e-4)."""
+        n = int(torch.as_tensor(initial_mean).shape[-1])
+        eye = torch.eye(n, dtype=torch.float64)
+        return cls.create(initial_mean, variance * eye, variance * eye,
+                          torch.full((n_observations,), variance, dtype=torch.float64))
+
+    @property
+    def n_state(self) -> int:
+        return int(self.initial_mean.shape[0])
+
+    @property
+    def n_observations(self) -> int:
+        return int(self.observation_variance.shape[0])
+
+
+@dataclass(frozen=True, eq=False)
+class FilterResult:
+    """The unscented filter's output; index 0 is the prior state, index t is frame t - 1.
+
+    Attributes
+    ----------
+    mean
+        (T + 1, n) filtered means ``m_t``.
+    covariance
+        (T + 1, n, n) filtered covariances ``P_t``.
+    log_likelihood
+        (T,) ``log p(y_t | y_1..t-1)`` of each frame (0 where nothing was observed).
+    max_jitter
+        The largest relative jitter that any Cholesky factorisation needed (0 if none).
+    dropped_entries
+        Observed entries left out of an update because ``h`` was not finite at one of the
+        step's sigma points (a marker behind a camera).
+    """
+
+    mean: torch.Tensor
+    covariance: torch.Tensor
+    log_likelihood: torch.Tensor
+    max_jitter: float
+    dropped_entries: int = 0
+
+    @property
+    def total_log_likelihood(self) -> float:
+        return float(self.log_likelihood.sum())
+
+
+@dataclass(frozen=True, eq=False)
+class SmootherResult:
+    """The RTS smoother's output; index 0 is the prior state, index t is frame t - 1.
+
+    Attributes
+    ----------
+    mean
+        (T + 1, n) smoothed means ``m^s_t``.
+    covariance
+        (T + 1, n, n) smoothed covariances ``P^s_t``.
+    cross_covariance
+        (T, n, n) ``Cov(z_t, z_{t-1} | y_1..T) = P^s_t G_{t-1}^T`` for t = 1 ... T.
+    filtered
+        The filter pass it was computed from.
+    """
+
+    mean: torch.Tensor
+    covariance: torch.Tensor
+    cross_covariance: torch.Tensor
+    filtered: FilterResult
+
+    @property
+    def log_likelihood(self) -> float:
+        """The marginal log-likelihood ``log p(y_1..T)`` of the parameters used."""
+        return self.filtered.total_log_likelihood
+
+
+# ----------------------------------------------------------------------------------------- helpers
+def symmetrise(a: torch.Tensor) -> torch.Tensor:
+    """``(A + A^T) / 2`` over the last two axes."""
+    return 0.5 * (a + a.transpose(-1, -2))
+
+
+def robust_cholesky(a: torch.Tensor, what: str) -> tuple[torch.Tensor, float]:
+    """Lower Cholesky factor of the symmetric matrix (or batch) ``a``, adding jitter if needed.
+
+    The jitter starts at :data:`JITTER_START` times the mean diagonal and grows tenfold up to
+    :data:`JITTER_MAX`; it is logged. Raises :class:`~lab.errors.NumericalError` beyond that.
+
+    Returns
+    -------
+    factor, relative_jitter
+        (..., n, n) and the relative jitter used (0.0 when none was needed).
+    """
+    factor, info = torch.linalg.cholesky_ex(a)
+    if not bool((info != 0).any()):
+        return factor, 0.0
+    if not bool(torch.isfinite(a).all()):
+        raise NumericalError(f"{what}: the covariance has non-finite entries")
+    scale = torch.diagonal(a, dim1=-2, dim2=-1).mean(-1).abs().clamp_min(1e-300)[..., None, None]
+    eye = torch.eye(a.shape[-1], dtype=a.dtype, device=a.device)
+    jitter = JITTER_START
+    while jitter <= JITTER_MAX:
+        factor, info = torch.linalg.cholesky_ex(a + jitter * scale * eye)
+        if not bool((info != 0).any()):
+            log.debug("%s: Cholesky needed a relative jitter of %.1e", what, jitter)
+            return factor, jitter
+        jitter *= 10.0
+    raise NumericalError(f"{what}: the covariance is not positive definite even with a relative jitter "
+                         f"of {JITTER_MAX:g}; the noise parameters have degenerated")
+
+
+def cubature_points(mean: torch.Tensor, factor: torch.Tensor) -> torch.Tensor:
+    """The ``2n`` cubature points ``m +- sqrt(n) L e_i``.
+
+    Parameters
+    ----------
+    mean
+        (..., n).
+    factor
+        (..., n, n) a square root ``L`` of the covariance (``L L^T = P``).
+
+    Returns
+    -------
+    torch.Tensor
+        (..., 2n, n): first ``m + sqrt(n) L[:, i]``, then ``m - sqrt(n) L[:, i]``.
+    """
+    n = mean.shape[-1]
+    spread = math.sqrt(n) * factor.transpose(-1, -2)
+    return torch.cat([mean.unsqueeze(-2) + spread, mean.unsqueeze(-2) - spread], dim=-2)
+
+
+# ----------------------------------------------------------------------------------------- filter
+def unscented_filter(measure: MeasurementFunction, observations: torch.Tensor, observed: torch.Tensor,
+                     parameters: NoiseParameters) -> FilterResult:
+    """Run the cubature Kalman filter forward over ``T`` frames.
+
+    Parameters
+    ----------
+    measure
+        ``h``: (N, n) states -> (N, d) predicted observations (batched over N).
+    observations
+        (T, d) ``y_t``; entries where ``observed`` is False are ignored (may be NaN).
+    observed
+        (T, d) bool.
+    parameters
+        ``mu0, V0, Q, R``.
+
+    Returns
+    -------
+    FilterResult
+    """
+    y_all = torch.as_tensor(observations, dtype=torch.float64)
+    mask_all = torch.as_tensor(observed, dtype=torch.bool)
+    T, d = y_all.shape
+    if mask_all.shape != (T, d) or parameters.n_observations != d:
+        raise ValueError(f"observations {tuple(y_all.shape)}, mask {tuple(mask_all.shape)} and R "
+                         f"({parameters.n_observations},) disagree")
+    n = parameters.n_state
+    weight = torch.where(mask_all, 1.0, 0.0).to(torch.float64)
+    y_all = torch.where(mask_all, y_all, 0.0)
+    inv_sqrt_r = parameters.observation_variance.rsqrt()
+    log_r = parameters.observation_variance.log()
+    q = parameters.transition_covariance
+    eye2n = torch.eye(2 * n, dtype=torch.float64)
+    deviation_scale = 1.0 / math.sqrt(2.0)     # X = [L, -L] / sqrt(2): X X^T = L L^T
+    means = torch.empty(T + 1, n, dtype=torch.float64)
+    covariances = torch.empty(T + 1, n, n, dtype=torch.float64)
+    log_likelihood = torch.zeros(T, dtype=torch.float64)
+    means[0] = parameters.initial_mean
+    covariances[0] = symmetrise(parameters.initial_covariance)
+    any_observed = mask_all.any(dim=1).tolist()
+    max_jitter = 0.0
+    dropped_entries = 0
+    m, p = means[0], covariances[0]
+    for t in range(T):
+        predicted = p + q
+        factor, jitter = robust_cholesky(predicted, f"filter step {t + 1}")
+        max_jitter = max(max_jitter, jitter)
+        if not any_observed[t]:
+            means[t + 1] = m
+            covariances[t + 1] = symmetrise(factor @ factor.T)
+            p = covariances[t + 1]
+            continue
+        points = cubature_points(m, factor)                              # (2n, n)
+        predicted_y = measure(points)                                    # (2n, d)
+        step_weight = weight[t]
+        finite = torch.isfinite(predicted_y).all(0)
+        if not bool(finite.all()):                # a sigma point behind a camera: drop those entries
+            step_weight = step_weight * finite
+            predicted_y = torch.where(finite, predicted_y, 0.0)
+            dropped_entries += int((weight[t] * ~finite).sum())
+        y_hat = predicted_y.mean(0)
+        scale = step_weight * inv_sqrt_r                                 # (d,), 0 where unobserved
+        ys = (predicted_y - y_hat).T * (scale / math.sqrt(2 * n))[:, None]   # (d, 2n)
+        rs = (y_all[t] - y_hat) * scale                                  # (d,)
+        info = eye2n + ys.T @ ys
+        info_factor, jitter = robust_cholesky(info, f"filter step {t + 1} (innovation)")
+        max_jitter = max(max_jitter, jitter)
+        b = ys.T @ rs                                                    # (2n,)
+        u = torch.cholesky_solve(b[:, None], info_factor)[:, 0]
+        x_dev = torch.cat([factor, -factor], dim=1) * deviation_scale   # (n, 2n)
+        m = m + x_dev @ u
+        w = torch.linalg.solve_triangular(info_factor, x_dev.T, upper=False)   # (2n, n)
+        p = w.T @ w
+        means[t + 1] = m
+        covariances[t + 1] = p
+        log_det = 2.0 * torch.log(torch.diagonal(info_factor)).sum() + (log_r * step_weight).sum()
+        log_likelihood[t] = -0.5 * (float(step_weight.sum()) * _LOG_2PI + log_det + rs @ rs - b @ u)
+    if dropped_entries:
+        log.warning("filter: %d observed entries were dropped because a sigma point projected behind a "
+                    "camera", dropped_entries)
+    return FilterResult(means, covariances, log_likelihood, max_jitter, dropped_entries)
+
+
+# ----------------------------------------------------------------------------------------- smoother
+def rts_smoother(filtered: FilterResult, transition_covariance: torch.Tensor) -> SmootherResult:
+    """The exact RTS smoother of the random walk, down to the prior state 0.
+
+    With identity dynamics the predicted mean of step t + 1 is ``m_t`` and its covariance
+    ``P_t + Q``; the gain ``G_t = P_t (P_t + Q)^-1`` is computed for all steps at once.
+
+    Parameters
+    ----------
+    filtered
+        The filter's output.
+    transition_covariance
+        (n, n) ``Q`` (the one the filter used).
+
+    Returns
+    -------
+    SmootherResult
+    """
+    m, p = filtered.mean, filtered.covariance
+    T = m.shape[0] - 1
+    predicted = symmetrise(p[:-1] + transition_covariance)               # (T, n, n): for steps 1..T
+    factor, jitter = robust_cholesky(predicted, "smoother gains")
+    if jitter:
+        predicted = predicted + jitter * torch.diagonal(predicted, dim1=-2, dim2=-1).mean(-1)[:, None, None] \
+            * torch.eye(predicted.shape[-1], dtype=predicted.dtype)
+    # G_t^T = (P_t + Q)^-1 P_t  (both symmetric)
+    gains = torch.cholesky_solve(p[:-1], factor).transpose(-1, -2)      # (T, n, n): G_0 .. G_{T-1}
+    smoothed_mean = torch.empty_like(m)
+    smoothed_cov = torch.empty_like(p)
+    smoothed_mean[T], smoothed_cov[T] = m[T], p[T]
+    for t in range(T - 1, -1, -1):
+        g = gains[t]
+        smoothed_mean[t] = m[t] + g @ (smoothed_mean[t + 1] - m[t])
+        smoothed_cov[t] = symmetrise(p[t] + g @ (smoothed_cov[t + 1] - predicted[t]) @ g.T)
+    cross = smoothed_cov[1:] @ gains.transpose(-1, -2)                   # Cov(z_t, z_{t-1}), t = 1..T
+    return SmootherResult(smoothed_mean, smoothed_cov, cross, filtered)
+
+
+def smooth(measure: MeasurementFunction, observations: torch.Tensor, observed: torch.Tensor,
+           parameters: NoiseParameters) -> SmootherResult:
+    """Filter forward, then smooth back (one E-step)."""
+    filtered = unscented_filter(measure, observations, observed, parameters)
+    return rts_smoother(filtered, parameters.transition_covariance)
