@@ -32,6 +32,7 @@ import numpy as np
 import torch
 
 from lab.errors import NumericalError
+from recon.threads import single_threaded
 from recon.unscented import (
     MeasurementFunction,
     NoiseParameters,
@@ -110,13 +111,30 @@ class EMResult:
     wall_time_s: float
 
 
-def transition_covariance_update(smoothed: SmootherResult) -> torch.Tensor:
-    """The M-step's ``Q``: mean over t = 1..T of ``E[(z_t - z_{t-1})(z_t - z_{t-1})^T]``, (n, n)."""
-    dm = smoothed.mean[1:] - smoothed.mean[:-1]
-    c = smoothed.cross_covariance
-    total = (dm.T @ dm + smoothed.covariance[1:].sum(0) + smoothed.covariance[:-1].sum(0)
-             - c.sum(0) - c.sum(0).T)
-    return symmetrise(total / dm.shape[0])
+def transition_covariance_update(smoothed: SmootherResult, real: torch.Tensor | None = None) -> torch.Tensor:
+    """The M-step's ``Q``: mean over the transitions of ``E[(z_t - z_{t-1})(z_t - z_{t-1})^T]``, (n, n).
+
+    Parameters
+    ----------
+    smoothed
+        The E-step (with or without a chain axis K).
+    real
+        Optional ([K,] T) bool, False for the padding frames at the end of a shorter chain;
+        transitions into them are left out.
+    """
+    mean, cov, cross = smoothed.mean, smoothed.covariance, smoothed.cross_covariance
+    if mean.ndim == 2:
+        mean, cov, cross = mean[None], cov[None], cross[None]
+    n = mean.shape[-1]
+    dm = (mean[:, 1:] - mean[:, :-1]).reshape(-1, n)                      # (K T, n)
+    expected = cov[:, 1:] + cov[:, :-1] - cross - cross.transpose(-1, -2)  # (K, T, n, n)
+    expected = expected.reshape(-1, n, n)
+    if real is None:
+        weight = torch.ones(dm.shape[0], dtype=torch.float64)
+    else:
+        weight = torch.as_tensor(real, dtype=torch.bool).reshape(-1).to(torch.float64)
+    total = (dm * weight[:, None]).T @ dm + (expected * weight[:, None, None]).sum(0)
+    return symmetrise(total / weight.sum())
 
 
 def observation_variance_update(measure: MeasurementFunction, smoothed: SmootherResult, observations: torch.Tensor,
@@ -124,34 +142,39 @@ def observation_variance_update(measure: MeasurementFunction, smoothed: Smoother
                                 ) -> torch.Tensor:
     """The M-step's diagonal ``R`` by the cubature rule over ``N(m^s_t, P^s_t)``, (d,).
 
-    Entries never observed keep their ``previous`` value.
+    ``observations``/``observed`` are ([K,] T, d); all chains are pooled. Entries never
+    observed keep their ``previous`` value.
     """
-    T, d = observations.shape
-    mask = torch.as_tensor(observed, dtype=torch.bool)
-    y = torch.where(mask, torch.as_tensor(observations, dtype=torch.float64), 0.0)
+    d = observations.shape[-1]
+    n = smoothed.mean.shape[-1]
+    mask = torch.as_tensor(observed, dtype=torch.bool).reshape(-1, d)
+    y = torch.where(mask, torch.as_tensor(observations, dtype=torch.float64).reshape(-1, d), 0.0)
+    means = smoothed.mean[..., 1:, :].reshape(-1, n)
+    covariances = smoothed.covariance[..., 1:, :, :].reshape(-1, n, n)
+    frames = mask.any(1).nonzero()[:, 0]                                  # only frames with observations
     total = torch.zeros(d, dtype=torch.float64)
-    counted = torch.zeros(T, d, dtype=torch.bool)
-    for start in range(0, T, chunk_frames):
-        stop = min(T, start + chunk_frames)
-        mean = smoothed.mean[1 + start:1 + stop]
-        factor, _ = robust_cholesky(symmetrise(smoothed.covariance[1 + start:1 + stop]), "M-step (R)")
-        points = cubature_points(mean, factor)                             # (k, 2n, n)
-        k, p2, n = points.shape
+    counts = torch.zeros(d, dtype=torch.float64)
+    for start in range(0, len(frames), chunk_frames):
+        rows = frames[start:start + chunk_frames]
+        factor, _ = robust_cholesky(symmetrise(covariances[rows]), "M-step (R)")
+        points = cubature_points(means[rows], factor)                      # (k, 2n, n)
+        k, p2, _ = points.shape
         predicted = measure(points.reshape(k * p2, n)).reshape(k, p2, d)
-        squared = (y[start:stop, None, :] - predicted) ** 2
-        usable = mask[start:stop] & torch.isfinite(predicted).all(1)      # (k, d)
-        counted[start:stop] = usable
+        squared = (y[rows, None, :] - predicted) ** 2
+        usable = mask[rows] & torch.isfinite(predicted).all(1)             # (k, d)
         total += torch.where(usable[:, None, :], squared, 0.0).mean(1).sum(0)
-    counts = counted.sum(0)
+        counts += usable.sum(0)
     updated = torch.where(counts > 0, total / counts.clamp_min(1), previous)
     return updated.clamp_min(MIN_OBSERVATION_VARIANCE)
 
 
 def maximise(measure: MeasurementFunction, smoothed: SmootherResult, observations: torch.Tensor,
-             observed: torch.Tensor, previous: NoiseParameters, chunk_frames: int = 200) -> NoiseParameters:
-    """One closed-form M-step."""
+             observed: torch.Tensor, previous: NoiseParameters, chunk_frames: int = 200,
+             real: torch.Tensor | None = None) -> NoiseParameters:
+    """One closed-form M-step (``real`` as in :func:`transition_covariance_update`)."""
     return NoiseParameters.create(
-        smoothed.mean[0], symmetrise(smoothed.covariance[0]), transition_covariance_update(smoothed),
+        smoothed.mean[..., 0, :], symmetrise(smoothed.covariance[..., 0, :, :]),
+        transition_covariance_update(smoothed, real),
         observation_variance_update(measure, smoothed, observations, observed, previous.observation_variance,
                                     chunk_frames))
 
@@ -159,20 +182,21 @@ def maximise(measure: MeasurementFunction, smoothed: SmootherResult, observation
 def relative_parameter_change(old: NoiseParameters, new: NoiseParameters) -> float:
     """The reference's convergence measure: mean of |new - old| / |old| over mu0, diag V0,
     diag Q and diag R (entries with old = 0 are skipped)."""
-    def diag(a: torch.Tensor) -> torch.Tensor:
-        return torch.diagonal(a)
+    def values(p: NoiseParameters) -> torch.Tensor:
+        def diag(a: torch.Tensor) -> torch.Tensor:
+            return torch.diagonal(a, dim1=-2, dim2=-1).reshape(-1)
 
-    old_values = torch.cat([old.initial_mean, diag(old.initial_covariance), diag(old.transition_covariance),
-                            old.observation_variance])
-    new_values = torch.cat([new.initial_mean, diag(new.initial_covariance), diag(new.transition_covariance),
-                            new.observation_variance])
+        return torch.cat([p.initial_mean.reshape(-1), diag(p.initial_covariance), diag(p.transition_covariance),
+                          p.observation_variance])
+
+    old_values, new_values = values(old), values(new)
     keep = old_values != 0
     return float(((new_values[keep] - old_values[keep]).abs() / old_values[keep].abs()).mean())
 
 
 def expectation_maximisation(measure: MeasurementFunction, observations: torch.Tensor, observed: torch.Tensor,
                              initial: NoiseParameters, options: EMOptions = EMOptions(),
-                             progress: EMProgress | None = None) -> EMResult:
+                             progress: EMProgress | None = None, real: torch.Tensor | None = None) -> EMResult:
     """Learn mu0, V0, Q, R by EM, then smooth once more with them.
 
     Parameters
@@ -180,14 +204,23 @@ def expectation_maximisation(measure: MeasurementFunction, observations: torch.T
     measure
         ``h``: (N, n) -> (N, d).
     observations, observed
-        (T, d) values and bool mask.
+        ([K,] T, d) values and bool mask (K chains sharing Q and R, each with its own prior).
     initial
         Starting parameters (e.g. :meth:`NoiseParameters.isotropic`).
     options
         See :class:`EMOptions`.
     progress
         Called after every M-step.
+    real
+        ([K,] T) bool, False on the padding frames of shorter chains.
     """
+    with single_threaded():
+        return _expectation_maximisation(measure, observations, observed, initial, options, progress, real)
+
+
+def _expectation_maximisation(measure: MeasurementFunction, observations: torch.Tensor, observed: torch.Tensor,
+                              initial: NoiseParameters, options: EMOptions, progress: EMProgress | None,
+                              real: torch.Tensor | None) -> EMResult:
     started = time.perf_counter()
     y = torch.as_tensor(observations, dtype=torch.float64)
     mask = torch.as_tensor(observed, dtype=torch.bool)
@@ -197,7 +230,7 @@ def expectation_maximisation(measure: MeasurementFunction, observations: torch.T
     changes: list[float] = []
     converged = False
     for iteration in range(1, options.max_iterations + 1):
-        updated = maximise(measure, smoothed, y, mask, parameters, options.chunk_frames)
+        updated = maximise(measure, smoothed, y, mask, parameters, options.chunk_frames, real)
         change = relative_parameter_change(parameters, updated)
         parameters = updated
         smoothed = smooth(measure, y, mask, parameters)

@@ -74,6 +74,11 @@ class ReconstructionOptions:
         ``V0 = Q = R = initial_variance * I`` at the start of EM (1e-4, normalised units).
     segment_frames, overlap_frames
         Frames each segment owns, and the extra frames it is given on each side.
+    chain_frames, chain_overlap
+        Within a segment, the temporal variants may smooth several chains of
+        ``chain_frames`` frames side by side in one batch (each given ``chain_overlap``
+        extra frames on both sides, sharing Q and R, each with its own prior state); 0
+        smooths the segment as one chain. Batching amortises the per-step cost.
     uncertainty_chunk
         Frames per batch when pushing sigma points through forward kinematics.
     """
@@ -84,6 +89,8 @@ class ReconstructionOptions:
     initial_variance: float = 1e-4
     segment_frames: int = 5000
     overlap_frames: int = 100
+    chain_frames: int = 0
+    chain_overlap: int = 30
     uncertainty_chunk: int = 250
 
     def __post_init__(self) -> None:
@@ -114,7 +121,8 @@ class SegmentResult:
     reprojected_px
         (k, C, M, 2) px, the markers projected into each camera.
     noise
-        The EM-learned parameters (temporal variants), else None.
+        The EM-learned parameters (temporal variants), else None: Q and R (d = 2 C M
+        entries, (camera, marker, xy) order) of the segment, mu0 and V0 of its first chain.
     observed_dimensions
         (d,) bool: which observation entries were ever observed in the segment (R's entries
         for the others keep their initial value).
@@ -285,50 +293,73 @@ def _finish(problem: _SegmentProblem, owned: slice, mean: torch.Tensor, covarian
     return out
 
 
+def _initial_state(problem: _SegmentProblem, frames: slice) -> torch.Tensor:
+    """(n,) latent state of the per-frame fit of the first well-observed frame in ``frames``."""
+    counts = problem.valid[frames].sum(axis=(1, 2))
+    enough = counts >= PoseFitOptions().min_observations
+    first = (frames.start or 0) + (int(np.argmax(enough)) if enough.any() else int(np.argmax(counts)))
+    fit = fit_poses(problem.skeleton, problem.cameras, np.arange(1), problem.uv[first:first + 1],
+                    problem.valid[first:first + 1].astype(float), problem.group_lengths, problem.marker_offsets,
+                    options=PoseFitOptions(confidence_threshold=0.5, max_iterations=50), limits=problem.limits)
+    return problem.space.from_pose(torch.tensor(fit.root_position[0]), torch.tensor(fit.rotations[0]))
+
+
+def plan_chains(n_frames: int, chain_frames: int, overlap: int) -> list[tuple[int, int, int, int]]:
+    """Chains of one segment as (owned start, owned stop, processed start, processed stop)."""
+    if chain_frames <= 0 or n_frames <= chain_frames + overlap:
+        return [(0, n_frames, 0, n_frames)]
+    return plan_segments(n_frames, chain_frames, overlap)
+
+
 def _temporal_segment(problem: _SegmentProblem, owned: slice, options: ReconstructionOptions,
                       progress: ReconstructionProgress | None) -> dict:
     model = problem.model
     T = len(problem.uv)
-    y = model.normalise(problem.uv).reshape(T, -1)
-    observed = torch.as_tensor(np.repeat(problem.valid[..., None], 2, axis=-1).reshape(T, -1))
-    keep = observed.any(0)
+    y_frames = model.normalise(problem.uv).reshape(T, -1)
+    observed_frames = torch.as_tensor(np.repeat(problem.valid[..., None], 2, axis=-1).reshape(T, -1))
+    keep = observed_frames.any(0)
     if not bool(keep.any()):
         raise InputDataError("no confident detection in these frames")
     keep_index = torch.nonzero(keep)[:, 0]
+    y_frames, observed_frames = y_frames[:, keep_index], observed_frames[:, keep_index]
+    d = len(keep_index)
 
     def measure(z: torch.Tensor) -> torch.Tensor:
         return model(z)[:, keep_index]
 
-    # mu0 from the per-frame fit of the first frame with enough observations
-    counts = problem.valid.sum(axis=(1, 2))
-    enough = counts >= PoseFitOptions().min_observations
-    first = int(np.argmax(enough)) if enough.any() else int(np.argmax(counts))
-    start_fit = fit_poses(problem.skeleton, problem.cameras, np.arange(1), problem.uv[first:first + 1],
-                          problem.valid[first:first + 1].astype(float), problem.group_lengths,
-                          problem.marker_offsets, options=PoseFitOptions(confidence_threshold=0.5, max_iterations=50),
-                          limits=problem.limits)
-    mu0 = problem.space.from_pose(torch.tensor(start_fit.root_position[0]), torch.tensor(start_fit.rotations[0]))
-    initial = NoiseParameters.isotropic(mu0, int(keep.sum()), options.initial_variance)
+    # chains smoothed side by side (shared Q and R, each its own prior), padded to one length
+    chains = plan_chains(T, options.chain_frames, options.chain_overlap)
+    length = max(p1 - p0 for _, _, p0, p1 in chains)
+    K = len(chains)
+    y = torch.full((K, length, d), float("nan"), dtype=F64)
+    observed = torch.zeros((K, length, d), dtype=torch.bool)
+    real = torch.zeros((K, length), dtype=torch.bool)
+    for k, (_, _, p0, p1) in enumerate(chains):
+        y[k, :p1 - p0], observed[k, :p1 - p0], real[k, :p1 - p0] = y_frames[p0:p1], observed_frames[p0:p1], True
+    mu0 = torch.stack([_initial_state(problem, slice(p0, p1)) for _, _, p0, p1 in chains])
+    initial = NoiseParameters.isotropic(mu0, d, options.initial_variance)
 
     def em_progress(iteration: int, ll: float, change: float) -> None:
         if progress is not None:
             progress("EM", iteration, options.em.max_iterations)
 
     with torch.no_grad():
-        result = expectation_maximisation(measure, y[:, keep_index], observed[:, keep_index], initial, options.em,
-                                          em_progress)
+        result = expectation_maximisation(measure, y, observed, initial, options.em, em_progress, real)
     smoothed = result.smoothed
-    out = _finish(problem, owned, smoothed.mean[1:], smoothed.covariance[1:], options)
+    n = model.n_state
+    mean = torch.empty(T, n, dtype=F64)
+    covariance = torch.empty(T, n, n, dtype=F64)
+    for k, (s0, s1, p0, _) in enumerate(chains):
+        mean[s0:s1] = smoothed.mean[k, 1 + s0 - p0:1 + s1 - p0]
+        covariance[s0:s1] = smoothed.covariance[k, 1 + s0 - p0:1 + s1 - p0]
+    out = _finish(problem, owned, mean, covariance, options)
     full_r = torch.full((model.n_observations,), options.initial_variance, dtype=F64)
     full_r[keep_index] = result.parameters.observation_variance
-    noise = NoiseParameters.create(result.parameters.initial_mean, result.parameters.initial_covariance,
+    noise = NoiseParameters.create(result.parameters.initial_mean[0], result.parameters.initial_covariance[0],
                                    result.parameters.transition_covariance, full_r)
     out.update(noise=noise, observed_dimensions=keep.numpy(), log_likelihood=result.log_likelihood,
                parameter_change=result.parameter_change, iterations=result.iterations,
                converged=result.converged)
-    if result.smoothed.filtered.dropped_entries:
-        log.warning("%d observations were dropped (sigma points behind a camera)",
-                    result.smoothed.filtered.dropped_entries)
     return out
 
 

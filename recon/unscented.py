@@ -58,12 +58,15 @@ JITTER_MAX = 1e-4
 class NoiseParameters:
     """The parameters learned by EM, in normalised state and observation units.
 
+    Several chains (independent stretches of one recording) may be smoothed together: they
+    share ``Q`` and ``R`` and each has its own prior state.
+
     Attributes
     ----------
     initial_mean
-        (n,) ``mu0``, the mean of the prior state 0.
+        (n,) or (K, n) ``mu0``, the mean of the prior state 0 (of each of K chains).
     initial_covariance
-        (n, n) ``V0``.
+        (n, n) or (K, n, n) ``V0``.
     transition_covariance
         (n, n) ``Q``, full.
     observation_variance
@@ -80,12 +83,12 @@ class NoiseParameters:
                transition_covariance: torch.Tensor, observation_variance: torch.Tensor) -> NoiseParameters:
         """Check shapes and finiteness and return float64 copies."""
         mu0 = torch.as_tensor(initial_mean, dtype=torch.float64).clone()
-        n = mu0.shape[-1] if mu0.ndim == 1 else -1
         v0 = torch.as_tensor(initial_covariance, dtype=torch.float64).clone()
         q = torch.as_tensor(transition_covariance, dtype=torch.float64).clone()
         r = torch.as_tensor(observation_variance, dtype=torch.float64).clone()
-        if mu0.ndim != 1 or v0.shape != (n, n) or q.shape != (n, n) or r.ndim != 1:
-            raise ValueError(f"expected mu0 (n,), V0 (n, n), Q (n, n), R (d,); got {tuple(mu0.shape)}, "
+        n = mu0.shape[-1] if mu0.ndim in (1, 2) else -1
+        if (mu0.ndim not in (1, 2) or v0.shape != mu0.shape + (n,) or q.shape != (n, n) or r.ndim != 1):
+            raise ValueError(f"expected mu0 ([K,] n), V0 ([K,] n, n), Q (n, n), R (d,); got {tuple(mu0.shape)}, "
                              f"{tuple(v0.shape)}, {tuple(q.shape)}, {tuple(r.shape)}")
         for name, value in (("mu0", mu0), ("V0", v0), ("Q", q), ("R", r)):
             if not bool(torch.isfinite(value).all()):
@@ -97,32 +100,40 @@ class NoiseParameters:
     @classmethod
     def isotropic(cls, initial_mean: torch.Tensor, n_observations: int, variance: float = 1e-4) -> NoiseParameters:
         """``V0 = Q = variance * I`` and ``R = variance`` (the ACM's start: 1e-4)."""
-        n = int(torch.as_tensor(initial_mean).shape[-1])
+        mu0 = torch.as_tensor(initial_mean, dtype=torch.float64)
+        n = int(mu0.shape[-1])
         eye = torch.eye(n, dtype=torch.float64)
-        return cls.create(initial_mean, variance * eye, variance * eye,
+        return cls.create(mu0, (variance * eye).expand(mu0.shape + (n,)), variance * eye,
                           torch.full((n_observations,), variance, dtype=torch.float64))
 
     @property
     def n_state(self) -> int:
-        return int(self.initial_mean.shape[0])
+        return int(self.initial_mean.shape[-1])
 
     @property
     def n_observations(self) -> int:
         return int(self.observation_variance.shape[0])
+
+    @property
+    def batched(self) -> bool:
+        """Whether the prior is given per chain (K, n)."""
+        return self.initial_mean.ndim == 2
 
 
 @dataclass(frozen=True, eq=False)
 class FilterResult:
     """The unscented filter's output; index 0 is the prior state, index t is frame t - 1.
 
+    Arrays have a leading chain axis K when the input had one.
+
     Attributes
     ----------
     mean
-        (T + 1, n) filtered means ``m_t``.
+        ([K,] T + 1, n) filtered means ``m_t``.
     covariance
-        (T + 1, n, n) filtered covariances ``P_t``.
+        ([K,] T + 1, n, n) filtered covariances ``P_t``.
     log_likelihood
-        (T,) ``log p(y_t | y_1..t-1)`` of each frame (0 where nothing was observed).
+        ([K,] T) ``log p(y_t | y_1..t-1)`` of each frame (0 where nothing was observed).
     max_jitter
         The largest relative jitter that any Cholesky factorisation needed (0 if none).
     dropped_entries
@@ -145,14 +156,16 @@ class FilterResult:
 class SmootherResult:
     """The RTS smoother's output; index 0 is the prior state, index t is frame t - 1.
 
+    Arrays have a leading chain axis K when the input had one.
+
     Attributes
     ----------
     mean
-        (T + 1, n) smoothed means ``m^s_t``.
+        ([K,] T + 1, n) smoothed means ``m^s_t``.
     covariance
-        (T + 1, n, n) smoothed covariances ``P^s_t``.
+        ([K,] T + 1, n, n) smoothed covariances ``P^s_t``.
     cross_covariance
-        (T, n, n) ``Cov(z_t, z_{t-1} | y_1..T) = P^s_t G_{t-1}^T`` for t = 1 ... T.
+        ([K,] T, n, n) ``Cov(z_t, z_{t-1} | y_1..T) = P^s_t G_{t-1}^T`` for t = 1 ... T.
     filtered
         The filter pass it was computed from.
     """
@@ -164,7 +177,7 @@ class SmootherResult:
 
     @property
     def log_likelihood(self) -> float:
-        """The marginal log-likelihood ``log p(y_1..T)`` of the parameters used."""
+        """The marginal log-likelihood ``log p(y_1..T)`` of the parameters used (all chains)."""
         return self.filtered.total_log_likelihood
 
 
@@ -226,18 +239,20 @@ def cubature_points(mean: torch.Tensor, factor: torch.Tensor) -> torch.Tensor:
 # ----------------------------------------------------------------------------------------- filter
 def unscented_filter(measure: MeasurementFunction, observations: torch.Tensor, observed: torch.Tensor,
                      parameters: NoiseParameters) -> FilterResult:
-    """Run the cubature Kalman filter forward over ``T`` frames.
+    """Run the cubature Kalman filter forward over ``T`` frames (of one or of K chains at once).
 
     Parameters
     ----------
     measure
         ``h``: (N, n) states -> (N, d) predicted observations (batched over N).
     observations
-        (T, d) ``y_t``; entries where ``observed`` is False are ignored (may be NaN).
+        ([K,] T, d) ``y_t``; entries where ``observed`` is False are ignored (may be NaN).
+        Chains of different lengths are padded at the end with unobserved frames (pure
+        predictions, which leave the smoothed earlier frames unchanged).
     observed
-        (T, d) bool.
+        ([K,] T, d) bool.
     parameters
-        ``mu0, V0, Q, R``.
+        ``mu0, V0, Q, R``; ``mu0`` and ``V0`` per chain when there is a chain axis.
 
     Returns
     -------
@@ -245,10 +260,16 @@ def unscented_filter(measure: MeasurementFunction, observations: torch.Tensor, o
     """
     y_all = torch.as_tensor(observations, dtype=torch.float64)
     mask_all = torch.as_tensor(observed, dtype=torch.bool)
-    T, d = y_all.shape
-    if mask_all.shape != (T, d) or parameters.n_observations != d:
-        raise ValueError(f"observations {tuple(y_all.shape)}, mask {tuple(mask_all.shape)} and R "
-                         f"({parameters.n_observations},) disagree")
+    single = y_all.ndim == 2
+    if single:
+        y_all, mask_all = y_all[None], mask_all[None]
+    K, T, d = y_all.shape
+    mu0, v0 = parameters.initial_mean, parameters.initial_covariance
+    if not parameters.batched:
+        mu0, v0 = mu0.expand(K, -1), v0.expand(K, -1, -1)
+    if mask_all.shape != (K, T, d) or parameters.n_observations != d or mu0.shape[0] != K:
+        raise ValueError(f"observations {tuple(y_all.shape)}, mask {tuple(mask_all.shape)}, mu0 "
+                         f"{tuple(parameters.initial_mean.shape)} and R ({parameters.n_observations},) disagree")
     n = parameters.n_state
     weight = torch.where(mask_all, 1.0, 0.0).to(torch.float64)
     y_all = torch.where(mask_all, y_all, 0.0)
@@ -257,52 +278,54 @@ def unscented_filter(measure: MeasurementFunction, observations: torch.Tensor, o
     q = parameters.transition_covariance
     eye2n = torch.eye(2 * n, dtype=torch.float64)
     deviation_scale = 1.0 / math.sqrt(2.0)     # X = [L, -L] / sqrt(2): X X^T = L L^T
-    means = torch.empty(T + 1, n, dtype=torch.float64)
-    covariances = torch.empty(T + 1, n, n, dtype=torch.float64)
-    log_likelihood = torch.zeros(T, dtype=torch.float64)
-    means[0] = parameters.initial_mean
-    covariances[0] = symmetrise(parameters.initial_covariance)
-    any_observed = mask_all.any(dim=1).tolist()
+    point_scale = 1.0 / math.sqrt(2 * n)
+    means = torch.empty(K, T + 1, n, dtype=torch.float64)
+    covariances = torch.empty(K, T + 1, n, n, dtype=torch.float64)
+    log_likelihood = torch.zeros(K, T, dtype=torch.float64)
+    m, p = mu0.clone(), symmetrise(v0)
+    means[:, 0], covariances[:, 0] = m, p
+    any_observed = mask_all.any(dim=2).any(dim=0).tolist()
     max_jitter = 0.0
     dropped_entries = 0
-    m, p = means[0], covariances[0]
     for t in range(T):
         predicted = p + q
         factor, jitter = robust_cholesky(predicted, f"filter step {t + 1}")
         max_jitter = max(max_jitter, jitter)
         if not any_observed[t]:
-            means[t + 1] = m
-            covariances[t + 1] = symmetrise(factor @ factor.T)
-            p = covariances[t + 1]
+            m, p = m, symmetrise(factor @ factor.transpose(-1, -2))
+            means[:, t + 1], covariances[:, t + 1] = m, p
             continue
-        points = cubature_points(m, factor)                              # (2n, n)
-        predicted_y = measure(points)                                    # (2n, d)
-        step_weight = weight[t]
-        finite = torch.isfinite(predicted_y).all(0)
-        if not bool(finite.all()):                # a sigma point behind a camera: drop those entries
+        points = cubature_points(m, factor)                              # (K, 2n, n)
+        predicted_y = measure(points.reshape(K * 2 * n, n)).reshape(K, 2 * n, d)
+        y_hat = predicted_y.mean(1)                                      # (K, d)
+        step_weight = weight[:, t]
+        if not bool(torch.isfinite(y_hat).all()):  # a sigma point behind a camera: drop those entries
+            finite = torch.isfinite(predicted_y).all(1)
+            dropped_entries += int((step_weight * ~finite).sum())
             step_weight = step_weight * finite
-            predicted_y = torch.where(finite, predicted_y, 0.0)
-            dropped_entries += int((weight[t] * ~finite).sum())
-        y_hat = predicted_y.mean(0)
-        scale = step_weight * inv_sqrt_r                                 # (d,), 0 where unobserved
-        ys = (predicted_y - y_hat).T * (scale / math.sqrt(2 * n))[:, None]   # (d, 2n)
-        rs = (y_all[t] - y_hat) * scale                                  # (d,)
-        info = eye2n + ys.T @ ys
+            predicted_y = torch.where(finite[:, None, :], predicted_y, 0.0)
+            y_hat = predicted_y.mean(1)
+        scale = step_weight * inv_sqrt_r                                 # (K, d), 0 where unobserved
+        ys = (predicted_y - y_hat[:, None, :]).transpose(1, 2) * (scale * point_scale)[..., None]   # (K, d, 2n)
+        rs = (y_all[:, t] - y_hat) * scale                               # (K, d)
+        info = eye2n + ys.transpose(1, 2) @ ys                           # (K, 2n, 2n)
         info_factor, jitter = robust_cholesky(info, f"filter step {t + 1} (innovation)")
         max_jitter = max(max_jitter, jitter)
-        b = ys.T @ rs                                                    # (2n,)
-        u = torch.cholesky_solve(b[:, None], info_factor)[:, 0]
-        x_dev = torch.cat([factor, -factor], dim=1) * deviation_scale   # (n, 2n)
-        m = m + x_dev @ u
-        w = torch.linalg.solve_triangular(info_factor, x_dev.T, upper=False)   # (2n, n)
-        p = w.T @ w
-        means[t + 1] = m
-        covariances[t + 1] = p
-        log_det = 2.0 * torch.log(torch.diagonal(info_factor)).sum() + (log_r * step_weight).sum()
-        log_likelihood[t] = -0.5 * (float(step_weight.sum()) * _LOG_2PI + log_det + rs @ rs - b @ u)
+        b = (ys.transpose(1, 2) @ rs[..., None])                         # (K, 2n, 1)
+        u = torch.cholesky_solve(b, info_factor)                         # (K, 2n, 1)
+        x_dev = torch.cat([factor, -factor], dim=2) * deviation_scale   # (K, n, 2n)
+        m = m + (x_dev @ u)[..., 0]
+        w = torch.linalg.solve_triangular(info_factor, x_dev.transpose(1, 2), upper=False)   # (K, 2n, n)
+        p = w.transpose(1, 2) @ w
+        means[:, t + 1], covariances[:, t + 1] = m, p
+        log_det = 2.0 * torch.log(torch.diagonal(info_factor, dim1=-2, dim2=-1)).sum(-1) + step_weight @ log_r
+        quadratic = (rs * rs).sum(-1) - (b * u)[..., 0].sum(-1)
+        log_likelihood[:, t] = -0.5 * (step_weight.sum(-1) * _LOG_2PI + log_det + quadratic)
     if dropped_entries:
         log.warning("filter: %d observed entries were dropped because a sigma point projected behind a "
                     "camera", dropped_entries)
+    if single:
+        means, covariances, log_likelihood = means[0], covariances[0], log_likelihood[0]
     return FilterResult(means, covariances, log_likelihood, max_jitter, dropped_entries)
 
 
@@ -316,7 +339,7 @@ def rts_smoother(filtered: FilterResult, transition_covariance: torch.Tensor) ->
     Parameters
     ----------
     filtered
-        The filter's output.
+        The filter's output (with or without a chain axis).
     transition_covariance
         (n, n) ``Q`` (the one the filter used).
 
@@ -325,22 +348,22 @@ def rts_smoother(filtered: FilterResult, transition_covariance: torch.Tensor) ->
     SmootherResult
     """
     m, p = filtered.mean, filtered.covariance
-    T = m.shape[0] - 1
-    predicted = symmetrise(p[:-1] + transition_covariance)               # (T, n, n): for steps 1..T
+    T = m.shape[-2] - 1
+    predicted = symmetrise(p[..., :-1, :, :] + transition_covariance)   # ([K,] T, n, n): for steps 1..T
     factor, jitter = robust_cholesky(predicted, "smoother gains")
     if jitter:
-        predicted = predicted + jitter * torch.diagonal(predicted, dim1=-2, dim2=-1).mean(-1)[:, None, None] \
-            * torch.eye(predicted.shape[-1], dtype=predicted.dtype)
+        predicted = factor @ factor.transpose(-1, -2)
     # G_t^T = (P_t + Q)^-1 P_t  (both symmetric)
-    gains = torch.cholesky_solve(p[:-1], factor).transpose(-1, -2)      # (T, n, n): G_0 .. G_{T-1}
+    gains = torch.cholesky_solve(p[..., :-1, :, :], factor).transpose(-1, -2)   # G_0 .. G_{T-1}
     smoothed_mean = torch.empty_like(m)
     smoothed_cov = torch.empty_like(p)
-    smoothed_mean[T], smoothed_cov[T] = m[T], p[T]
+    smoothed_mean[..., T, :], smoothed_cov[..., T, :, :] = m[..., T, :], p[..., T, :, :]
     for t in range(T - 1, -1, -1):
-        g = gains[t]
-        smoothed_mean[t] = m[t] + g @ (smoothed_mean[t + 1] - m[t])
-        smoothed_cov[t] = symmetrise(p[t] + g @ (smoothed_cov[t + 1] - predicted[t]) @ g.T)
-    cross = smoothed_cov[1:] @ gains.transpose(-1, -2)                   # Cov(z_t, z_{t-1}), t = 1..T
+        g = gains[..., t, :, :]
+        smoothed_mean[..., t, :] = m[..., t, :] + (g @ (smoothed_mean[..., t + 1, :] - m[..., t, :])[..., None])[..., 0]
+        smoothed_cov[..., t, :, :] = symmetrise(
+            p[..., t, :, :] + g @ (smoothed_cov[..., t + 1, :, :] - predicted[..., t, :, :]) @ g.transpose(-1, -2))
+    cross = smoothed_cov[..., 1:, :, :] @ gains.transpose(-1, -2)       # Cov(z_t, z_{t-1}), t = 1..T
     return SmootherResult(smoothed_mean, smoothed_cov, cross, filtered)
 
 

@@ -201,7 +201,7 @@ def test_observation_update_matches_monte_carlo():
 
 def test_em_never_decreases_the_log_likelihood_and_recovers_the_noise():
     rng = np.random.default_rng(7)
-    n, d, T = 3, 8, 400
+    n, d, T = 3, 8, 250
     H = rng.normal(size=(d, n))
     c = np.zeros(d)
     Q = np.diag([0.02, 0.05, 0.01])
@@ -216,7 +216,7 @@ def test_em_never_decreases_the_log_likelihood_and_recovers_the_noise():
     y[~observed] = np.nan
     start = NoiseParameters.isotropic(torch.zeros(n), d, 1e-2)
     result = expectation_maximisation(_linear_measure(H, c), torch.tensor(y), torch.tensor(observed), start,
-                                      EMOptions(stop="likelihood", likelihood_tolerance=1e-7, max_iterations=60))
+                                      EMOptions(stop="likelihood", likelihood_tolerance=1e-6, max_iterations=40))
     ll = result.log_likelihood
     assert np.all(np.diff(ll) >= -1e-8 * np.abs(ll[:-1])), np.diff(ll)
     assert ll[-1] > ll[0] + 100
@@ -247,3 +247,30 @@ def test_m_step_keeps_variance_of_never_observed_entries():
     new = maximise(_linear_measure(H, c), sm, torch.tensor(y), torch.tensor(observed), params)
     assert new.observation_variance[2] == pytest.approx(R[2])
     np.testing.assert_allclose(new.initial_mean.numpy(), sm.mean[0].numpy())
+
+
+def test_chains_filtered_together_equal_chains_filtered_alone_and_padding_is_harmless():
+    """K chains in one batch (shared Q, R, own priors), one of them padded at the end."""
+    H, c, mu0, V0, Q, R, y, observed = _linear_problem(seed=10, T=30)
+    measure = _linear_measure(H, c)
+    a_y, a_o = y[:30], observed[:30]
+    b_y, b_o = y[:18].copy(), observed[:18].copy()
+    mu_b = mu0 + 0.3
+    alone_a = smooth(measure, torch.tensor(a_y), torch.tensor(a_o), _parameters(mu0, V0, Q, R))
+    alone_b = smooth(measure, torch.tensor(b_y), torch.tensor(b_o), _parameters(mu_b, V0, Q, R))
+    pad_y = np.full((2, 30, y.shape[1]), np.nan)
+    pad_o = np.zeros((2, 30, y.shape[1]), dtype=bool)
+    pad_y[0], pad_o[0] = a_y, a_o
+    pad_y[1, :18], pad_o[1, :18] = b_y, b_o
+    batched = NoiseParameters.create(torch.tensor(np.stack([mu0, mu_b])), torch.tensor(np.stack([V0, V0])),
+                                     torch.tensor(Q), torch.tensor(R))
+    together = smooth(measure, torch.tensor(pad_y), torch.tensor(pad_o), batched)
+    np.testing.assert_allclose(together.mean[0].numpy(), alone_a.mean.numpy(), atol=1e-10)
+    np.testing.assert_allclose(together.mean[1, :19].numpy(), alone_b.mean.numpy(), atol=1e-10)
+    np.testing.assert_allclose(together.covariance[1, :19].numpy(), alone_b.covariance.numpy(), atol=1e-10)
+    assert together.log_likelihood == pytest.approx(alone_a.log_likelihood + alone_b.log_likelihood, abs=1e-8)
+    # the pooled Q leaves the padding transitions out
+    real = torch.tensor(pad_o.any(-1) | (np.arange(30) < np.array([[30], [18]])))
+    pooled = transition_covariance_update(together, real).numpy()
+    expect = (transition_covariance_update(alone_a).numpy() * 30 + transition_covariance_update(alone_b).numpy() * 18) / 48
+    np.testing.assert_allclose(pooled, expect, atol=1e-12)

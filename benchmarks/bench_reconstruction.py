@@ -1,0 +1,369 @@
+"""Pose reconstruction: speed of the ACM smoother, accuracy of the five variants, real-rig figures.
+
+Run:
+  .venv/bin/python benchmarks/bench_reconstruction.py speed      [--frames 1000 --repeats 3]
+  .venv/bin/python benchmarks/bench_reconstruction.py accuracy   [--frames 600 --seeds 3]
+  .venv/bin/python benchmarks/bench_reconstruction.py real       (needs ../shared/data)
+
+speed: full EM + final smoothing of a simulated recording (4 cameras x 43 markers) with the
+true animal, median of several runs, each in its own process (peak RSS per run); the
+baseline measured in the same run is the reference's update, the textbook unscented update
+that forms and inverts the innovation covariance S (up to 344 x 344) at every step, timed
+over the same frames with the same sigma points. A cProfile of one run lists where the time
+goes.
+
+accuracy: simulated rigs with ground truth (seeds x frames; detector noise, occlusions,
+confident outliers), skeleton learned from 200 simulated labelled frames, each variant
+reconstructed from the same detections; joint errors, errors where markers were undetected
+and against time since the last detection, velocity/acceleration tails, bone-angle errors.
+
+real: the published rig's table_2 DeepLabCut sequences with the skeleton learned from
+table_2's manual labels; reprojection error against confident detections, and the
+leave-one-camera-out error of camera 0 (cam1), for the ACM and the naive skeleton.
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import io
+import json
+import math
+import pstats
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+DATA = ROOT.parent / "shared" / "data" / "acm-rig-20210511"
+LAB = [sys.executable, "-m", "lab.cli.main", "-q"]
+VARIANTS = ("acm", "temporal", "joint-angle", "naive", "surface")
+RATE_HZ = 100.0
+
+
+# ------------------------------------------------------------------------------------- helpers
+def _simulate(work: Path, frames: int, seed: int, labels: int) -> Path:
+    path = work / f"sim-{seed}-{frames}.h5"
+    if not path.exists():
+        subprocess.run(LAB + ["simulate", "--rig", str(ROOT / "rigs" / "sim-4cam.toml"), "-n", str(frames),
+                              "--labels", str(labels), "--seed", str(seed), "--out", str(path)], check=True,
+                       stdout=subprocess.DEVNULL)
+    return path
+
+
+def _load_sim(path: Path):
+    from detect.session_io import read_detections
+    from lab.session import Session
+    from recon.session_io import read_calibration
+
+    with Session.open(path) as s:
+        truth = {k: s.read_array(f"/ground_truth/sim/{k}").data
+                 for k in ("joints", "markers", "group_lengths", "marker_offsets", "rotations")}
+        return read_calibration(s, "truth"), read_detections(s, "sim"), truth
+
+
+# ------------------------------------------------------------------------------------- speed
+def _reference_update_seconds(model, y, observed, smoothed_mean, smoothed_cov, steps: int) -> float:
+    """Seconds per step of the textbook update (explicit S and S^-1), at the same sigma points."""
+    import torch
+
+    n = model.n_state
+    times = []
+    with torch.no_grad():
+        for t in range(steps):
+            started = time.perf_counter()
+            factor = torch.linalg.cholesky(smoothed_cov[t])
+            spread = math.sqrt(n) * factor.T
+            points = torch.cat([smoothed_mean[t] + spread, smoothed_mean[t] - spread])
+            predicted = model(points)[:, observed[t]]
+            y_hat = predicted.mean(0)
+            dy = (predicted - y_hat) / math.sqrt(2 * n)
+            dx = (points - smoothed_mean[t]) / math.sqrt(2 * n)
+            S = dy.T @ dy + torch.diag(torch.full((dy.shape[1],), 1e-4, dtype=torch.float64))
+            S_inv = torch.linalg.inv(S)
+            C = dx.T @ dy
+            K = C @ S_inv
+            _ = smoothed_mean[t] + K @ (y[t, observed[t]] - y_hat)
+            _ = smoothed_cov[t] - K @ S @ K.T
+            _ = torch.logdet(S)
+            times.append(time.perf_counter() - started)
+    return statistics.median(times)
+
+
+def _speed_one(frames: int, chain_frames: int, profile: bool) -> dict:
+    import torch
+
+    from recon.em import EMOptions
+    from recon.reconstruct import ReconstructionOptions, reconstruct
+    from recon.skeleton import load_skeleton
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = _simulate(Path(tmp), frames, 21, 0)
+        cameras, det, truth = _load_sim(path)
+    skeleton = load_skeleton("acm-rodent")
+    options = ReconstructionOptions(variant="acm", chain_frames=chain_frames, em=EMOptions())
+    profiler = cProfile.Profile() if profile else None
+    started = time.perf_counter()
+    if profiler:
+        profiler.enable()
+    result = reconstruct(skeleton, cameras, det.frames, det.uv, det.confidence, truth["group_lengths"],
+                         truth["marker_offsets"], options=options)
+    if profiler:
+        profiler.disable()
+    wall = time.perf_counter() - started
+    seg = result.segments[0]
+    error = np.linalg.norm(result.joints - truth["joints"], axis=-1)
+    out = {"frames": frames, "chain_frames": chain_frames, "wall_s": wall, "em_iterations": seg.iterations,
+           "e_steps": seg.iterations + 1, "em_wall_s": wall,
+           "ms_per_step_iteration": wall / (frames * (seg.iterations + 1)) * 1e3,
+           "joint_error_median_mm": float(np.median(error)),
+           "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    if profiler:
+        text = io.StringIO()
+        pstats.Stats(profiler, stream=text).sort_stats("tottime").print_stats(15)
+        out["profile"] = text.getvalue()
+        # the baseline, in this process: the textbook update at the final posterior's sigma points
+        from recon.latent import PoseSpace
+        from recon.measurement import MarkerObservationModel
+
+        model = MarkerObservationModel.create(PoseSpace.create(skeleton), cameras, truth["group_lengths"],
+                                              truth["marker_offsets"])
+        T = len(det.frames)
+        y = model.normalise(det.uv).reshape(T, -1)
+        valid = np.isfinite(det.uv[..., 0]) & (det.confidence > 0.9)
+        observed = torch.as_tensor(np.repeat(valid[..., None], 2, -1).reshape(T, -1))
+        mean = torch.tensor(result.state_mean)
+        cov = torch.tensor(result.state_covariance) + 1e-4 * torch.eye(model.n_state, dtype=torch.float64)
+        torch.set_num_threads(1)
+        out["reference_update_ms_per_step"] = _reference_update_seconds(model, y, observed, mean, cov, 100) * 1e3
+    return out
+
+
+def speed(args: argparse.Namespace) -> None:
+    runs = []
+    for r in range(args.repeats):
+        spec = json.dumps({"frames": args.frames, "chain_frames": args.chain_frames, "profile": r == 0})
+        done = subprocess.run([sys.executable, __file__, "one-speed", spec], capture_output=True, text=True)
+        if done.returncode != 0:
+            print(done.stderr[-3000:])
+            raise SystemExit(1)
+        runs.append(json.loads(done.stdout.strip().splitlines()[-1]))
+    profile = runs[0].pop("profile")
+    for run in runs:
+        print(json.dumps(run))
+    wall = statistics.median(r["wall_s"] for r in runs)
+    per = statistics.median(r["ms_per_step_iteration"] for r in runs)
+    print(f"median of {len(runs)}: {wall:.1f} s for {args.frames} frames, {per:.3f} ms per step-iteration "
+          f"(reference on this machine: 74 ms -> {74 / per:.0f}x); peak RSS "
+          f"{statistics.median(r['peak_rss_mb'] for r in runs):.0f} MB")
+    print(f"baseline in the same run: textbook update with explicit S^-1: "
+          f"{runs[0]['reference_update_ms_per_step']:.2f} ms per step (update only)")
+    print(profile)
+
+
+# ------------------------------------------------------------------------------------- accuracy
+def _angle_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    cos = (a * b).sum(-1) / (np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1))
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+def _metrics(skeleton, result, truth, valid) -> dict:
+    """Accuracy figures of one reconstruction against the simulated truth."""
+    dt_ms = 1000.0 / RATE_HZ
+    out: dict[str, float] = {}
+    markers = np.linalg.norm(result.markers - truth["markers"], axis=-1)                    # (T, M)
+    detected = valid.sum(1) >= 2                                                             # (T, M) triangulable
+    out["marker_median_mm"] = float(np.nanmedian(markers))
+    out["marker_p95_mm"] = float(np.nanpercentile(markers, 95))
+    out["marker_undetected_median_mm"] = float(np.nanmedian(markers[~detected])) if (~detected).any() else math.nan
+    out["marker_undetected_p95_mm"] = float(np.nanpercentile(markers[~detected], 95)) if (~detected).any() else math.nan
+    out["marker_missing_fraction"] = float(np.isnan(markers).mean())
+    # time since the marker was last detected in >= 2 cameras
+    since = np.zeros(detected.shape)
+    for t in range(1, len(since)):
+        since[t] = np.where(detected[t], 0, since[t - 1] + 1)
+    for lo, hi in ((0, 0), (1, 5), (6, 20), (21, 10 ** 9)):
+        sel = (since >= lo) & (since <= hi)
+        key = f"marker_median_mm_since_{lo}_{hi if hi < 10 ** 9 else 'inf'}"
+        out[key] = float(np.nanmedian(markers[sel])) if sel.any() and np.isfinite(markers[sel]).any() else math.nan
+    if np.isfinite(result.joints).any():
+        joints = np.linalg.norm(result.joints - truth["joints"], axis=-1)                    # (T, J)
+        out["joint_median_mm"] = float(np.nanmedian(joints))
+        out["joint_p95_mm"] = float(np.nanpercentile(joints, 95))
+        out["joint_fraction_over_40mm"] = float(np.nanmean(joints > 40))
+        velocity = np.linalg.norm(np.diff(result.joints, axis=0), axis=-1) / 10.0 / dt_ms      # cm/ms
+        acceleration = np.linalg.norm(np.diff(result.joints, 2, axis=0), axis=-1) / 10.0 / dt_ms ** 2
+        true_v = np.linalg.norm(np.diff(truth["joints"], axis=0), axis=-1) / 10.0 / dt_ms
+        true_a = np.linalg.norm(np.diff(truth["joints"], 2, axis=0), axis=-1) / 10.0 / dt_ms ** 2
+        out["velocity_fraction_over_0.08"] = float(np.mean(velocity > 0.08))
+        out["acceleration_fraction_over_0.02"] = float(np.mean(acceleration > 0.02))
+        out["truth_velocity_fraction_over_0.08"] = float(np.mean(true_v > 0.08))
+        out["truth_acceleration_fraction_over_0.02"] = float(np.mean(true_a > 0.02))
+        child = np.arange(1, skeleton.n_joints)              # joint b + 1 is the child of bone b
+        parent = skeleton.bone_parent_joint
+        est = result.joints[:, child] - result.joints[:, parent]
+        tru = truth["joints"][:, child] - truth["joints"][:, parent]
+        angle = _angle_between(est, tru)
+        out["bone_angle_median_deg"] = float(np.nanmedian(angle))
+        out["bone_angle_p95_deg"] = float(np.nanpercentile(angle, 95))
+        if np.isfinite(result.joint_std).any():
+            z = (result.joints - truth["joints"]) / result.joint_std
+            out["joint_error_within_2sd_fraction"] = float(np.nanmean(np.abs(z) < 2))
+    return out
+
+
+def _accuracy_one(frames: int, seed: int) -> list[dict]:
+    from recon.learn import learn_skeleton
+    from recon.reconstruct import ReconstructionOptions, reconstruct
+    from recon.skeleton import load_skeleton
+    from detect.session_io import read_labels
+    from lab.session import Session
+
+    skeleton = load_skeleton("acm-rodent")
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        path = _simulate(Path(tmp), frames, seed, 200)
+        cameras, det, truth = _load_sim(path)
+        with Session.open(path) as s:
+            labels = read_labels(s, "sim")
+    learned = learn_skeleton(skeleton, cameras, labels.frames, labels.uv, species="rat", weight_g=300.0)
+    valid = np.isfinite(det.uv[..., 0]) & (det.confidence > 0.9)
+    for variant in VARIANTS:
+        started = time.perf_counter()
+        result = reconstruct(skeleton, cameras, det.frames, det.uv, det.confidence, learned.group_lengths,
+                             learned.marker_offsets, options=ReconstructionOptions(variant=variant))
+        row = {"seed": seed, "frames": frames, "variant": variant, "wall_s": time.perf_counter() - started,
+               "em_iterations": result.segments[0].iterations}
+        row.update(_metrics(skeleton, result, truth, valid))
+        rows.append(row)
+    return rows
+
+
+def accuracy(args: argparse.Namespace) -> None:
+    rows = []
+    for seed in range(1, args.seeds + 1):
+        done = subprocess.run([sys.executable, __file__, "one-accuracy", json.dumps({"frames": args.frames,
+                                                                                     "seed": seed})],
+                              capture_output=True, text=True)
+        if done.returncode != 0:
+            print(done.stderr[-3000:])
+            raise SystemExit(1)
+        for line in done.stdout.strip().splitlines():
+            if line.startswith("{"):
+                rows.append(json.loads(line))
+                print(line, flush=True)
+    keys = [k for k in rows[0] if k not in ("seed", "frames", "variant")]
+    print("\nmedian over seeds:")
+    for variant in VARIANTS:
+        sel = [r for r in rows if r["variant"] == variant]
+        summary = {k: statistics.median(r.get(k, math.nan) for r in sel) for k in keys
+                   if all(isinstance(r.get(k), (int, float)) for r in sel)}
+        print(variant, json.dumps({k: round(v, 4) for k, v in summary.items()}))
+
+
+# ------------------------------------------------------------------------------------- real data
+def _real_session(work: Path) -> Path:
+    session = work / "table_2.h5"
+    subprocess.run(LAB + ["import", "acm", str(session), "--rig", str(ROOT / "rigs" / "acm-table-2021.toml"),
+                          "--calibration-dir", str(DATA), "--labels", str(DATA / "table_2" / "labels_manual.npz"),
+                          "--detections", str(DATA / "table_2" / "labels_dlc_081600_082400.npy"),
+                          "--detections", str(DATA / "table_2" / "labels_dlc_114800_115700.npy")],
+                   check=True, stdout=subprocess.DEVNULL)
+    from lab.workflows.learning import learn_session_skeleton
+
+    learn_session_skeleton(session)
+    return session
+
+
+def _real_one(session: Path, run: str, start: int, stop: int, step: int, variant: str, leave_out: int | None) -> dict:
+    from detect.session_io import read_detections
+    from lab.session import Session
+    from recon.camera import CameraSet
+    from recon.reconstruct import ReconstructionOptions, reconstruct
+    from recon.session_io import read_calibration, read_learned_skeleton
+    from recon.skeleton import Skeleton
+
+    with Session.open(session) as s:
+        det = read_detections(s, run)
+        cameras = read_calibration(s, "acm")
+        text, lengths, offsets = read_learned_skeleton(s, "learned")
+    skeleton = Skeleton.from_toml(text)
+    order = [det.camera_names.index(c) for c in cameras.names]
+    uv = np.full((len(det.frames), len(cameras), skeleton.n_markers, 2), np.nan)
+    conf = np.zeros(uv.shape[:-1])
+    for j, name in enumerate(det.marker_names):
+        m = skeleton.find_marker(name)
+        uv[:, :, m] = det.uv[:, order, j]
+        conf[:, :, m] = det.confidence[:, order, j]
+    pick = (det.frames >= start) & (det.frames < stop) & ((det.frames - start) % step == 0)
+    uv, conf, frames = uv[pick], conf[pick], det.frames[pick]
+    used_conf = conf.copy()
+    if leave_out is not None:
+        used_conf[:, leave_out] = 0.0
+    started = time.perf_counter()
+    result = reconstruct(skeleton, cameras, frames, uv, used_conf, lengths, offsets,
+                         options=ReconstructionOptions(variant=variant))
+    wall = time.perf_counter() - started
+    confident = np.isfinite(uv[..., 0]) & (conf > 0.9)
+    error = np.linalg.norm(result.reprojected_px - uv, axis=-1)                              # (T, C, M)
+    cams = [leave_out] if leave_out is not None else list(range(len(cameras)))
+    e = error[:, cams][confident[:, cams]]
+    seg = result.segments[0]
+    return {"run": run, "step": step, "frames": int(pick.sum()), "variant": variant, "left_out": leave_out,
+            "wall_s": wall, "em_iterations": seg.iterations,
+            "ms_per_step_iteration": wall / (pick.sum() * (seg.iterations + 1)) * 1e3,
+            "median_px": float(np.nanmedian(e)), "p95_px": float(np.nanpercentile(e, 95)), "points": int(e.size)}
+
+
+def real(args: argparse.Namespace) -> None:
+    if not DATA.exists():
+        print(f"skipped: {DATA} not found")
+        return
+    with tempfile.TemporaryDirectory() as tmp:
+        session = _real_session(Path(tmp))
+        cases = [("labels_dlc_081600_082400", 81600, 82400), ("labels_dlc_114800_115700", 114800, 115700)]
+        for run, start, stop in cases:
+            for step in (5, 1):
+                for variant in ("acm", "naive"):
+                    for leave_out in (None, 0):
+                        if run.startswith("labels_dlc_114800") and leave_out is not None:
+                            continue
+                        row = _real_one(session, run, start, stop, step, variant, leave_out)
+                        print(json.dumps(row), flush=True)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("mode", choices=("speed", "accuracy", "real", "one-speed", "one-accuracy"))
+    parser.add_argument("spec", nargs="?")
+    parser.add_argument("--frames", type=int, default=None)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--chain-frames", type=int, default=0)
+    args = parser.parse_args()
+    if args.mode == "one-speed":
+        spec = json.loads(args.spec)
+        print(json.dumps(_speed_one(spec["frames"], spec["chain_frames"], spec["profile"])))
+    elif args.mode == "one-accuracy":
+        spec = json.loads(args.spec)
+        for row in _accuracy_one(spec["frames"], spec["seed"]):
+            print(json.dumps(row), flush=True)
+    elif args.mode == "speed":
+        args.frames = args.frames or 1000
+        speed(args)
+    elif args.mode == "accuracy":
+        args.frames = args.frames or 600
+        accuracy(args)
+    else:
+        real(args)
+
+
+if __name__ == "__main__":
+    main()
