@@ -28,12 +28,13 @@ COEFFICIENT = "coefficient"
 PAW = "paw"
 STATISTIC = "statistic"  # (count, mean, median, rmse, p95)
 BOUND = "bound"  # (low, high)
+SEGMENT = "segment"  # a block of frames processed together (e.g. one EM fit of a reconstruction)
 
 #: Every axis name a session may use.
 AXES: frozenset[str] = frozenset(
     {
         FRAME, CAMERA, MARKER, JOINT, BONE, LENGTH_GROUP, STATE, STATE2, ITERATION,
-        SAMPLE, TRIGGER, CLOCK_PAIR, RECORD, XY, XYZ, ROW, COL, COEFFICIENT, PAW, STATISTIC, BOUND,
+        SAMPLE, TRIGGER, CLOCK_PAIR, RECORD, XY, XYZ, ROW, COL, COEFFICIENT, PAW, STATISTIC, BOUND, SEGMENT,
     }
 )
 
@@ -48,6 +49,7 @@ UNITS: dict[str, str] = {
     "g": "gram",
     "1": "dimensionless (counts, indices, flags, normalised quantities)",
     "us": "microsecond",
+    "s": "second (durations such as wall times)",
     "Hz": "hertz",
 }
 

@@ -81,6 +81,7 @@ from lab.session_runs import (
     RUN_KINDS,
     TMP_PREFIX,
     Run,
+    RunArray,
     check_run_kind,
     check_run_name,
     remove_stale_runs,
@@ -88,7 +89,7 @@ from lab.session_runs import (
 
 __all__ = [
     "ANALYSIS_KIND", "FLUSH_INTERVAL_S", "ROOT_ATTRS", "RUN_ATTRS", "RUN_KINDS", "SCHEMA",
-    "SCHEMA_VERSION", "LabeledArray", "NodeInfo", "Run", "Session", "Step", "Stream",
+    "SCHEMA_VERSION", "LabeledArray", "NodeInfo", "Run", "RunArray", "Session", "Step", "Stream",
     "check_run_kind", "check_run_name", "parse_schema_version",
 ]
 

@@ -193,6 +193,65 @@ def write_dataset(file: h5py.File, path: str, data: Any, dims: Sequence[str], un
     return ds
 
 
+def create_empty_dataset(file: h5py.File, path: str, shape: Sequence[int], dtype: Any, dims: Sequence[str],
+                         units: str, attrs: Mapping[str, Any] | None, compression: str | None,
+                         chunk_rows: int | None = None) -> h5py.Dataset:
+    """Create a preallocated, chunked numeric dataset (filled with NaN, or 0 for integers and bools).
+
+    The dataset is chunked along its first axis, so it can be filled a block of rows at a time
+    (a long recording written segment by segment without holding it in memory).
+
+    Parameters
+    ----------
+    file
+        The open, writable file.
+    path
+        Absolute path of the new dataset; must not exist.
+    shape
+        The full shape; the first axis is the one written in blocks.
+    dtype
+        Numeric or bool numpy dtype.
+    dims, units, attrs, compression
+        As :func:`write_dataset`.
+    chunk_rows
+        Rows per chunk; by default about 256 KiB per chunk.
+
+    Raises
+    ------
+    ValueError
+        If ``dims`` does not fit ``shape``, a name or unit is unknown, or ``shape`` is empty.
+    TypeError
+        If the dtype is not numeric or bool.
+    """
+    where = f"dataset {path!r}"
+    shape = tuple(int(n) for n in shape)
+    if not shape or any(n < 0 for n in shape):
+        raise ValueError(f"{where}: a preallocated dataset needs at least one axis and sizes >= 0, got {shape}")
+    if compression not in COMPRESSIONS:
+        raise ValueError(f"{where}: compression must be one of {COMPRESSIONS}, got {compression!r}")
+    dt = np.dtype(dtype)
+    if dt.kind not in "biufc":
+        raise TypeError(f"{where}: dtype {dt} is not numeric or bool")
+    try:
+        dims = check_dims(dims, len(shape))
+        check_units(units)
+    except ValueError as exc:
+        raise ValueError(f"{where} of shape {shape}: {exc}") from exc
+    converted = convert_attrs(attrs or {}, where, DATASET_ATTRS)
+    row_bytes = max(1, dt.itemsize * int(np.prod(shape[1:], dtype=np.int64)))
+    rows = chunk_rows or max(1, (256 * 1024) // row_bytes)
+    kwargs: dict[str, Any] = {}
+    if shape[0] and all(shape):
+        kwargs["chunks"] = (max(1, min(rows, shape[0])), *shape[1:])
+        if compression:
+            kwargs.update(compression=compression, shuffle=True)
+    fill = np.nan if dt.kind in "fc" else 0
+    ds = file.create_dataset(path, shape=shape, dtype=dt, fillvalue=fill, **kwargs)
+    set_labels(ds, dims, units)
+    ds.attrs.update(converted)
+    return ds
+
+
 def set_labels(ds: h5py.Dataset, dims: Sequence[str], units: str) -> None:
     """Write the ``dims`` (string array) and ``units`` attributes of a dataset."""
     ds.attrs["dims"] = np.array(list(dims), dtype=STR_DTYPE)

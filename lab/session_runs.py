@@ -16,6 +16,7 @@ from pathlib import PurePath
 from typing import TYPE_CHECKING, Any
 
 import h5py
+import numpy as np
 
 from lab import __version__
 from lab.errors import MissingDataError, RunExistsError, SessionError
@@ -25,6 +26,7 @@ from lab.session_io import (
     LabeledArray,
     abs_path,
     convert_attrs,
+    create_empty_dataset,
     read_labeled,
     write_dataset,
 )
@@ -197,6 +199,39 @@ class Run:
         write_dataset(file, target, data, dims, units, attrs, compression)
         return f"{self.path}/{rel}"
 
+    def create_array(self, path: str, shape: Sequence[int], *, dtype: Any = "float64", dims: Sequence[str],
+                     units: str, attrs: Mapping[str, Any] | None = None, compression: str | None = "gzip",
+                     chunk_rows: int | None = None) -> RunArray:
+        """Preallocate a dataset in the run, to be filled block by block along its first axis.
+
+        The dataset starts as NaN (0 for integers and bools); write rows with
+        :meth:`RunArray.write`. Like everything in the run it appears only at commit.
+
+        Parameters
+        ----------
+        path
+            Relative path in the run, e.g. ``"joints"``.
+        shape
+            The full shape, e.g. ``(n_frames, n_joints, 3)``.
+        dtype, dims, units, attrs, compression
+            As :meth:`write_array` (numeric or bool dtypes only).
+        chunk_rows
+            Rows of the first axis per HDF5 chunk (about 256 KiB per chunk by default).
+
+        Raises
+        ------
+        SessionError
+            If the run is no longer open or the dataset was already written.
+        """
+        rel = self._rel(path, allow_root=False)
+        file = self._file()
+        target = f"{self._tmp}/{rel}"
+        if target in file:
+            raise SessionError(f"'{self.path}/{rel}' was already written in this run of "
+                               f"'{self._session.path}'")
+        ds = create_empty_dataset(file, target, shape, dtype, dims, units, attrs, compression, chunk_rows)
+        return RunArray(self, ds, f"{self.path}/{rel}")
+
     def write_attrs(self, path: str, attrs: Mapping[str, Any]) -> None:
         """Set attributes on the run (``path=""``), a group in it (created) or a dataset.
 
@@ -296,3 +331,52 @@ class Run:
         if any(part.startswith(".") for part in rel.split("/") if part):
             raise ValueError(f"names inside run {self.path!r} must not start with '.': {path!r}")
         return rel
+
+
+class RunArray:
+    """A preallocated dataset of an open run; made by :meth:`Run.create_array`.
+
+    Attributes
+    ----------
+    path : str
+        The dataset's path once the run is committed.
+    shape : tuple of int
+        Its full shape.
+    """
+
+    def __init__(self, run: Run, dataset: h5py.Dataset, path: str) -> None:
+        self._run = run
+        self._ds = dataset
+        self.path = path
+        self.shape: tuple[int, ...] = tuple(dataset.shape)
+
+    def __repr__(self) -> str:
+        return f"RunArray({self.path!r}, shape={self.shape})"
+
+    def write(self, start: int, rows: Any) -> int:
+        """Write ``rows`` (shape ``(k, *shape[1:])``) at positions ``start .. start + k`` of axis 0.
+
+        Returns
+        -------
+        int
+            ``start + k``, where the next block goes.
+
+        Raises
+        ------
+        ValueError
+            If the rows have the wrong shape or do not fit.
+        SessionError
+            If the run is no longer open.
+        """
+        self._run._file()
+        rows = np.asarray(rows)
+        k = rows.shape[0] if rows.ndim else 0
+        if rows.ndim != len(self.shape) or tuple(rows.shape[1:]) != self.shape[1:]:
+            raise ValueError(f"{self.path}: rows must have shape (k, {', '.join(map(str, self.shape[1:]))}); "
+                             f"got {rows.shape}")
+        if start < 0 or start + k > self.shape[0]:
+            raise ValueError(f"{self.path}: rows {start}..{start + k} do not fit its {self.shape[0]} rows")
+        if k:
+            self._ds[start:start + k] = rows
+            self._run._session._touch()
+        return start + k

@@ -18,13 +18,16 @@ def demo(
     frames: Annotated[int, typer.Option("--frames", "-n", min=1,
                                         help="Number of frames (2000 = 20 s at 100 Hz).")] = 2000,
     seed: Annotated[int, typer.Option("--seed", min=0, help="Random seed.")] = 0,
+    reconstruct_frames: Annotated[int, typer.Option("--reconstruct-frames", min=0,
+                                                    help="Reconstruct this many first frames (0: skip).")] = 300,
 ) -> None:
     """Run kinelab end to end on the simulated rig and summarise what it produced.
 
     Today: simulate a recording (cameras, triggers, detections, labels, ground truth) into
-    OUT/session.h5, check its parts against each other, and learn the animal's skeleton from
-    the labelled frames, compared with the true one. Later stages (calibration,
-    reconstruction) join as they are built.
+    OUT/session.h5, check its parts against each other, learn the animal's skeleton from
+    the labelled frames, compared with the true one, and reconstruct the first frames with the
+    ACM and the learned skeleton, compared with the true joints. Later stages (calibration,
+    detection) join as they are built.
     """
     from lab.errors import SessionError
     from lab.rig import load_rig
@@ -50,12 +53,35 @@ def demo(
     run, learned, skeleton = learn_session_skeleton(session_path, labels_run="sim", calibration_run="truth")
     with Session.open(session_path) as session:
         truth = session.read_array("/ground_truth/sim/group_lengths").data
-        steps = [record["command"] for record in session.provenance()]
     error = abs(learned.group_lengths - truth)
     body = [g for g, name in enumerate(skeleton.length_groups) if not name.startswith("tail")]
     o = learned.overall
     console.print(f"  skeleton   {run}: learned in {learned.wall_time_s:.1f} s from {len(learned.frames)} frames; "
                   f"reprojection RMSE {o.rmse:.2f} px; bone lengths vs truth: mean error {error.mean():.2f} mm "
                   f"({error[body].mean():.2f} mm without the tail)", markup=False, highlight=False)
+    if reconstruct_frames:
+        _reconstruct(console, session_path, run.rsplit("/", 1)[1], min(frames, reconstruct_frames))
+    with Session.open(session_path) as session:
+        steps = [record["command"] for record in session.provenance()]
     console.print(f"  provenance {', '.join(steps)}; inspect it with: lab inspect {session_path}",
                   markup=False, highlight=False)
+
+
+def _reconstruct(console, session_path: Path, skeleton_run: str, frames: int) -> None:
+    """The ACM on the first frames with the learned skeleton, against the true joints."""
+    import numpy as np
+
+    from lab.workflows.reconstruction import read_truth_errors, reconstruct_session
+
+    if frames < 2:
+        console.print("  reconstruct skipped: it needs at least two frames", markup=False, highlight=False)
+        return
+    outcome = reconstruct_session(session_path, detections_run="sim", skeleton_run=skeleton_run,
+                                  calibration_run="truth", name="acm", overwrite=True, stop=frames)
+    error = read_truth_errors(session_path, outcome.run)
+    med_px, p95_px = outcome.reprojection_px
+    console.print(f"  reconstruct {outcome.run}: first {len(outcome.frames)} frames with the ACM and the learned "
+                  f"skeleton in {outcome.wall_time_s:.1f} s ({outcome.iterations} EM iterations); joint position "
+                  f"error vs truth: median {np.median(error):.2f} mm, p95 {np.percentile(error, 95):.2f} mm; "
+                  f"reprojection median {med_px:.2f} px, p95 {p95_px:.2f} px", markup=False, highlight=False,
+                  soft_wrap=True)

@@ -48,7 +48,7 @@ def _root(
 
 
 def _register_commands() -> None:
-    from lab.cli import demo, imports, info, inspect, learn, rig, simulate
+    from lab.cli import demo, imports, info, inspect, learn, reconstruct, rig, simulate
 
     app.command("info", help=info.info.__doc__)(info.info)
     app.add_typer(rig.app, name="rig")
@@ -57,6 +57,7 @@ def _register_commands() -> None:
     app.command("simulate", help=simulate.simulate.__doc__)(simulate.simulate)
     app.command("learn-skeleton", help=learn.learn_skeleton.__doc__)(learn.learn_skeleton)
     app.command("fit-poses", help=learn.fit_poses.__doc__)(learn.fit_poses)
+    app.command("reconstruct", help=reconstruct.reconstruct.__doc__)(reconstruct.reconstruct)
     app.command("demo", help=demo.demo.__doc__)(demo.demo)
 
 

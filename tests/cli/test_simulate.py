@@ -143,7 +143,7 @@ def test_a_failure_midway_leaves_the_old_session_and_no_debris(tmp_path: Path, s
 
 
 def test_demo_prints_a_summary(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    assert run(["-q", "demo", "--out", str(tmp_path / "demo"), "--frames", "200"]) == 0
+    assert run(["-q", "demo", "--out", str(tmp_path / "demo"), "--frames", "200", "--reconstruct-frames", "100"]) == 0
     out = capsys.readouterr().out
     assert "200 frames at 100 Hz" in out
     assert "triangulating confident detections" in out
@@ -153,6 +153,9 @@ def test_demo_prints_a_summary(tmp_path: Path, capsys: pytest.CaptureFixture[str
     assert "/skeleton/learned" in out
     body_error = float(out.split("mm (")[1].split(" mm without the tail")[0])
     assert body_error < 2.0  # learned bone lengths against the simulated animal
+    assert "/reconstruction/acm: first 100 frames with the ACM and the learned skeleton" in out
+    joint_median = float(out.split("error vs truth: median ")[1].split(" mm")[0])
+    assert joint_median < 5.0  # the ACM with the learned skeleton against the true joints
 
 
 @pytest.mark.parametrize("edit,fragments", [

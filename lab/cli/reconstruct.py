@@ -1,0 +1,118 @@
+"""``lab reconstruct``: 3D joints, angles and their uncertainty for every frame of a detections run."""
+
+from __future__ import annotations
+
+import math
+from enum import Enum
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+from lab.cli import console as consoles
+
+
+class Variant(str, Enum):
+    """The variants of :mod:`recon.reconstruct` (kept equal to its ``VARIANTS`` by a test)."""
+
+    acm = "acm"
+    temporal = "temporal"
+    joint_angle = "joint-angle"
+    naive = "naive"
+    surface = "surface"
+
+
+class StopRule(str, Enum):
+    """EM's stopping rules (:class:`recon.em.EMOptions`)."""
+
+    parameters = "parameters"
+    likelihood = "likelihood"
+
+
+def reconstruct(
+    session: Annotated[Path, typer.Argument(help="The session file.", show_default=False)],
+    detections: Annotated[Optional[str], typer.Option("--detections", help="Detections run (default: latest).")] = None,
+    skeleton: Annotated[Optional[str], typer.Option("--skeleton", help="Skeleton run (default: latest).")] = None,
+    calibration: Annotated[Optional[str], typer.Option("--calibration",
+                                                       help="Calibration run (default: latest).")] = None,
+    variant: Annotated[Variant, typer.Option("--variant", help="acm: limits + temporal model; temporal: no "
+                                             "limits; joint-angle: per-frame fit; naive: per-frame fit without "
+                                             "limits; surface: triangulated markers.")] = Variant.acm,
+    start: Annotated[Optional[int], typer.Option("--start", min=0,
+                                                 help="First frame (default: the run's first).")] = None,
+    stop: Annotated[Optional[int], typer.Option("--stop", min=0,
+                                                help="Stop before this frame (default: after the run's last).")] = None,
+    step: Annotated[int, typer.Option("--step", min=1, help="Use every K-th frame (the time step).")] = 1,
+    threshold: Annotated[float, typer.Option("--confidence", min=0.0, max=1.0,
+                                             help="Use detections more confident than this.")] = 0.9,
+    stop_rule: Annotated[StopRule, typer.Option("--stop-rule", help="EM stops when the parameters (the "
+                                                "reference's rule) or the log-likelihood change little.")
+                         ] = StopRule.parameters,
+    max_iterations: Annotated[int, typer.Option("--max-iterations", min=1, help="EM iteration cap.")] = 100,
+    segment_frames: Annotated[int, typer.Option("--segment-frames", min=2,
+                                                help="Frames per segment (bounds memory; EM per segment).")] = 5000,
+    name: Annotated[Optional[str], typer.Option("--name", help="Reconstruction run to write (default: the "
+                                                "variant's name).")] = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing run.")] = False,
+) -> None:
+    """Reconstruct the 3D skeleton of every frame of a detections run with the learned skeleton
+    (the ACM: joint angle limits and an unscented RTS smoother whose noise EM learns, or one of
+    the paper's ablations); writes joints, angles, markers, reprojections and covariances to
+    /reconstruction/NAME. A segment that fails is stored as NaN and the command exits with 8."""
+    from lab.workflows.reconstruction import PartialReconstructionError, reconstruct_session
+    from recon.em import EMOptions
+    from recon.reconstruct import ReconstructionOptions
+
+    options = ReconstructionOptions(variant=variant.value, confidence_threshold=threshold,
+                                    em=EMOptions(stop=stop_rule.value, max_iterations=max_iterations),
+                                    segment_frames=segment_frames)
+    err = consoles.stderr()
+    with Progress(TextColumn("{task.description}"), BarColumn(bar_width=None), TimeElapsedColumn(), console=err,
+                  transient=True) as bar:
+        task = bar.add_task("reconstructing", total=None)
+        where = {"segment": (0, 1)}
+
+        def progress(stage: str, done: int, total: int) -> None:
+            if stage == "segment":
+                where["segment"] = (done, total)
+                bar.update(task, description=f"segment {min(done + 1, total)} of {total}", completed=done,
+                           total=total)
+            else:
+                s, n = where["segment"]
+                bar.update(task, description=f"segment {s + 1} of {n}: {stage} iteration {done} (cap {total})")
+
+        try:
+            outcome = reconstruct_session(session, detections_run=detections, skeleton_run=skeleton,
+                                          calibration_run=calibration, name=name, overwrite=overwrite, start=start,
+                                          stop=stop, step=step, options=options, progress=progress)
+        except PartialReconstructionError as exc:
+            failure: PartialReconstructionError | None = exc
+            outcome = exc.outcome
+        else:
+            failure = None
+    _report(outcome)
+    if failure is not None:
+        raise failure
+
+
+def _report(outcome) -> None:
+    out = consoles.stdout()
+    frames = outcome.frames
+    segments = outcome.segments
+    iterations = ", ".join(str(s.iterations) for s in segments)
+    converged = sum(s.converged for s in segments)
+    em = (f"; EM iterations {iterations} ({converged} of {len(segments)} segments converged)"
+          if outcome.variant in ("acm", "temporal") else "")
+    out.print(f"{outcome.run}: {len(frames)} frames ({frames[0]} to {frames[-1]}, step {outcome.step}) "
+              f"reconstructed with the {outcome.variant} variant in {outcome.wall_time_s:.1f} s, "
+              f"{len(segments)} segment(s){em}", markup=False, highlight=False, soft_wrap=True)
+    med, p95 = outcome.reprojection_px
+    text = "n/a" if math.isnan(med) else f"median {med:.2f} px, p95 {p95:.2f} px"
+    out.print(f"  reprojection error vs the {outcome.detections_used} confident detections used "
+              f"({len(outcome.cameras)} cameras): {text}", markup=False, highlight=False, soft_wrap=True)
+    if outcome.missing_markers:
+        out.print(f"  markers without detections (model only): {', '.join(outcome.missing_markers)}",
+                  markup=False, highlight=False, soft_wrap=True)
+    for s in outcome.failed:
+        out.print(f"  FAILED frames {s.start_frame}-{s.stop_frame - 1}: {s.error}", markup=False, highlight=False, soft_wrap=True)

@@ -1,0 +1,430 @@
+"""Reconstruct the 3D skeleton of a detections run: ``lab reconstruct``.
+
+Reads a detections run, a learned skeleton run and a calibration run, maps the detections
+onto the calibration's cameras and the skeleton's markers by NAME (aliases included), runs
+:func:`recon.reconstruct.iter_segments` over the frames asked for and stores each segment as
+soon as it is done into ``/reconstruction/<name>`` (layout: :mod:`recon.reconstruction_io`),
+inside one provenance step.
+
+Everything a user can get wrong (missing runs, too few cameras, markers the skeleton does
+not know, frame ranges outside the run, no confident detection, a damaged calibration or
+skeleton, an existing run) is refused before any work and before anything is written.
+
+Failed segments: a segment whose reconstruction fails (a numerical failure, or no
+confident detection in it) is recorded in the run with NaN arrays and its error message,
+the other segments are stored normally, the run is committed and the step logged (its
+parameters list ``failed_segments``), and then :class:`PartialReconstructionError` (a
+:class:`~lab.errors.NumericalError`, exit code 8) names the failed frame ranges. When every
+segment fails, nothing is written (an existing run replaced with ``overwrite`` survives) and
+a :class:`~lab.errors.NumericalError` lists each segment's error.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from lab.errors import InputDataError, MissingDataError, NumericalError, RunExistsError
+from lab.session import Session, check_run_name
+
+if TYPE_CHECKING:  # the stages import torch; the CLI imports this module lazily anyway
+    from detect.observations import MarkerDetections
+    from recon.camera import CameraSet
+    from recon.reconstruct import ReconstructionOptions, ReconstructionProgress
+    from recon.skeleton import Skeleton
+
+log = logging.getLogger(__name__)
+
+#: ``method`` attribute of the run, per variant.
+METHODS: dict[str, str] = {
+    "acm": "ACM: joint angle limits and temporal model (unscented RTS smoother, noise learned by EM)",
+    "temporal": "temporal model without joint angle limits (unscented RTS smoother, noise learned by EM)",
+    "joint-angle": "joint angle model (per-frame fit)",
+    "naive": "naive skeleton model (per-frame fit without joint angle limits)",
+    "surface": "surface model (every marker triangulated from its confident detections, linear DLT)",
+}
+#: ``uncertainty`` attribute of the run: the temporal variants' and the others'.
+UNCERTAINTY = "cubature sigma points of the smoothing posterior through forward kinematics"
+NO_UNCERTAINTY = "none (NaN): per-frame variants have no posterior"
+
+
+@dataclass(frozen=True)
+class SegmentSummary:
+    """What one segment did.
+
+    Attributes
+    ----------
+    start_frame, stop_frame
+        The frames it owns, ``start_frame <= frame < stop_frame``.
+    iterations, converged
+        EM's (0 and False for the per-frame variants).
+    wall_time_s
+        Its time.
+    error
+        None, or why it failed.
+    """
+
+    start_frame: int
+    stop_frame: int
+    iterations: int
+    converged: bool
+    wall_time_s: float
+    error: str | None
+
+
+@dataclass(frozen=True, eq=False)
+class ReconstructionOutcome:
+    """The result of :func:`reconstruct_session` (the arrays are in the session).
+
+    Attributes
+    ----------
+    run
+        The run written, ``/reconstruction/<name>``.
+    variant, method
+        What was run.
+    frames
+        (T,) the frame indices reconstructed.
+    step
+        Every ``step``-th frame was used.
+    segments
+        One summary per segment.
+    wall_time_s
+        Time of the whole reconstruction, writing included.
+    reprojection_px
+        (median, p95) px of the distance between the reprojected markers and the confident
+        detections used (NaN when none was reconstructed).
+    detections_used
+        Number of confident detections the reconstruction used.
+    cameras
+        The cameras used (the calibration's that the detections have).
+    missing_markers
+        Markers of the skeleton the detections do not have (reconstructed from the model alone).
+    """
+
+    run: str
+    variant: str
+    method: str
+    frames: np.ndarray
+    step: int
+    segments: tuple[SegmentSummary, ...]
+    wall_time_s: float
+    reprojection_px: tuple[float, float]
+    detections_used: int
+    cameras: tuple[str, ...]
+    missing_markers: tuple[str, ...] = field(default=())
+
+    @property
+    def failed(self) -> tuple[SegmentSummary, ...]:
+        """The segments that failed."""
+        return tuple(s for s in self.segments if s.error)
+
+    @property
+    def iterations(self) -> int:
+        """EM iterations of all segments together."""
+        return int(sum(s.iterations for s in self.segments))
+
+
+class PartialReconstructionError(NumericalError):
+    """Some segments failed; the others were stored. ``outcome`` describes what was written."""
+
+    def __init__(self, message: str, outcome: ReconstructionOutcome) -> None:
+        super().__init__(message)
+        self.outcome = outcome
+
+
+@dataclass(frozen=True, eq=False)
+class _Inputs:
+    """The checked inputs of a reconstruction, in the skeleton's marker and the calibration's camera order."""
+
+    skeleton: Skeleton
+    cameras: CameraSet
+    frames: np.ndarray
+    uv: np.ndarray
+    confidence: np.ndarray
+    group_lengths: np.ndarray
+    marker_offsets: np.ndarray
+    missing_markers: tuple[str, ...]
+
+
+def _frame_positions(frames: np.ndarray, start: int | None, stop: int | None, step: int, source: str) -> np.ndarray:
+    """Positions into ``frames`` of the frames ``start <= frame < stop``, every ``step``-th."""
+    lo, hi = int(frames[0]), int(frames[-1]) + 1
+    span = f"its frames are {lo} to {hi - 1} ({len(frames)} frames)"
+    first = lo if start is None else int(start)
+    end = hi if stop is None else int(stop)
+    if not lo <= first < hi:
+        raise InputDataError(f"{source}: start frame {first} (--start) is outside the run: {span}")
+    if not lo < end <= hi:
+        raise InputDataError(f"{source}: stop frame {end} (--stop, exclusive) is outside the run: {span}; "
+                             f"expected {lo + 1} to {hi}")
+    if end <= first:
+        raise InputDataError(f"{source}: frames {first} to {end} (--start, --stop) are an empty range; expected "
+                             "start < stop")
+    positions = np.flatnonzero((frames >= first) & (frames < end))[::step]
+    if len(positions) < 2:
+        raise InputDataError(f"{source}: frames {first} <= frame < {end}, every {step}th, select "
+                             f"{len(positions)} frame(s); reconstruction needs at least two ({span})")
+    gaps = np.unique(np.diff(frames[positions]))
+    if len(gaps) > 1:
+        log.warning("%s: the selected frames are not evenly spaced (steps of %s frames); the temporal model "
+                    "treats consecutive selected frames as one time step", source,
+                    ", ".join(str(int(g)) for g in gaps[:5]))
+    return positions
+
+
+def _align_detections(detections: MarkerDetections, cameras: CameraSet, skeleton: Skeleton, source: str
+                      ) -> tuple[np.ndarray, np.ndarray, CameraSet, tuple[str, ...]]:
+    """(uv, confidence, cameras used, missing markers) in calibration camera and skeleton marker order."""
+    from recon.camera import CameraSet
+
+    unknown_cameras = [c for c in detections.camera_names if c not in cameras.names]
+    if unknown_cameras:
+        raise InputDataError(f"{source}: camera_names: {', '.join(unknown_cameras)} are not in the calibration "
+                             f"(its cameras: {', '.join(cameras.names)})")
+    used = [c for c in cameras.names if c in detections.camera_names]
+    if len(used) < 2:
+        raise InputDataError(f"{source}: camera_names: reconstruction needs detections from at least two "
+                             f"calibrated cameras; the run has {len(used)} ({', '.join(used) or 'none'})")
+    skipped = [c for c in cameras.names if c not in used]
+    if skipped:
+        log.info("%s: the calibration's cameras %s have no detections and are not used", source, ", ".join(skipped))
+    order = [detections.camera_names.index(c) for c in used]
+    unknown = [name for name in detections.marker_names if skeleton.find_marker(name) is None]
+    if unknown:
+        raise InputDataError(f"{source}: marker_names: {', '.join(unknown)} are not markers of the skeleton "
+                             f"'{skeleton.name}' (its markers: {', '.join(skeleton.marker_names)}); "
+                             "use the skeleton run learned for these detections (--skeleton)")
+    uv = np.full((len(detections.frames), len(used), skeleton.n_markers, 2), np.nan)
+    confidence = np.zeros(uv.shape[:-1])
+    seen = np.zeros(skeleton.n_markers, dtype=bool)
+    for j, name in enumerate(detections.marker_names):
+        m = skeleton.find_marker(name)
+        if seen[m]:
+            raise InputDataError(f"{source}: marker_names: '{name}' and another name are the same marker "
+                                 f"'{skeleton.marker_names[m]}' of skeleton '{skeleton.name}'")
+        seen[m] = True
+        uv[:, :, m] = detections.uv[:, order, j]
+        confidence[:, :, m] = detections.confidence[:, order, j]
+    missing = tuple(skeleton.marker_names[m] for m in np.flatnonzero(~seen))
+    if missing:
+        log.warning("%s: the detections have no %s; these markers are reconstructed from the model alone",
+                    source, ", ".join(missing))
+    return uv, confidence, CameraSet.create([cameras[c] for c in used]), missing
+
+
+def _read_inputs(session: Session, path: Path, detections_path: str, skeleton_path: str, calibration_path: str,
+                 start: int | None, stop: int | None, step: int, threshold: float) -> _Inputs:
+    from detect.session_io import read_detections
+    from recon.session_io import read_calibration, read_learned_skeleton
+    from recon.skeleton import Skeleton
+
+    detections = read_detections(session, detections_path.rsplit("/", 1)[1])
+    try:
+        cameras = read_calibration(session, calibration_path.rsplit("/", 1)[1])
+    except InputDataError as exc:
+        raise InputDataError(f"{path}:{calibration_path}: {exc}") from None
+    text, lengths, offsets = read_learned_skeleton(session, skeleton_path.rsplit("/", 1)[1])
+    skeleton = Skeleton.from_toml(text, source=f"{path}:{skeleton_path}/definition_toml")
+    for key, data, shape in (("group_lengths", lengths, (len(skeleton.length_groups),)),
+                             ("marker_offsets", offsets, (skeleton.n_markers, 3))):
+        data = np.asarray(data)
+        where = f"{path}:{skeleton_path}/{key}"
+        if data.shape != shape or not np.issubdtype(data.dtype, np.number):
+            raise InputDataError(f"{where}: expected numbers (mm) of shape {shape} for skeleton '{skeleton.name}'; "
+                                 f"found {data.dtype} of shape {data.shape}")
+        if not np.isfinite(data).all():
+            raise InputDataError(f"{where}: expected finite mm values; found {int((~np.isfinite(data)).sum())} "
+                                 "non-finite ones")
+    source = f"{path}:{detections_path}"
+    positions = _frame_positions(detections.frames, start, stop, step, source)
+    uv, confidence, used, missing = _align_detections(detections, cameras, skeleton, source)
+    uv, confidence = uv[positions], confidence[positions]
+    frames = detections.frames[positions]
+    valid = np.isfinite(uv).all(-1) & (confidence > threshold)
+    if not valid.any():
+        finite = int(np.isfinite(uv[..., 0]).sum())
+        raise InputDataError(f"{source}: none of the {finite} finite detections of frames {frames[0]} to "
+                             f"{frames[-1]} is more confident than {threshold:g} (--confidence); nothing to "
+                             "reconstruct from")
+    return _Inputs(skeleton, used, frames, uv, confidence, np.asarray(lengths, float), np.asarray(offsets, float),
+                   missing)
+
+
+def _reprojection(reprojected: np.ndarray, uv: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray,
+                                                                                      np.ndarray]:
+    """(per-frame RMS px, per-frame count, the errors px of the valid detections)."""
+    error = np.linalg.norm(reprojected - uv, axis=-1)                    # (k, C, M)
+    count = valid.sum(axis=(1, 2))
+    squared = np.where(valid, error, 0.0) ** 2
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rms = np.sqrt(squared.sum(axis=(1, 2)) / count)
+    rms[count == 0] = np.nan
+    used = error[valid]
+    return rms, count, used[np.isfinite(used)].astype(np.float32)
+
+
+def reconstruct_session(session_path: str | os.PathLike[str], *, detections_run: str | None = None,
+                        skeleton_run: str | None = None, calibration_run: str | None = None,
+                        name: str | None = None, overwrite: bool = False, start: int | None = None,
+                        stop: int | None = None, step: int = 1, options: ReconstructionOptions | None = None,
+                        progress: ReconstructionProgress | None = None) -> ReconstructionOutcome:
+    """Reconstruct the frames of a detections run and store them as ``/reconstruction/<name>``.
+
+    Parameters
+    ----------
+    session_path
+        The session file.
+    detections_run, skeleton_run, calibration_run
+        The runs to use (default: the latest of each kind).
+    name
+        The run to write (default: the variant's name).
+    overwrite
+        Replace an existing run of that name.
+    start, stop
+        Frame indices, ``start <= frame < stop`` (default: the whole detections run).
+    step
+        Use every ``step``-th of those frames (the reference's time step).
+    options
+        :class:`recon.reconstruct.ReconstructionOptions` (variant, confidence, EM, segments).
+    progress
+        Called as ``progress(stage, done, total)`` (stages ``"segment"`` and ``"EM"``).
+
+    Returns
+    -------
+    ReconstructionOutcome
+
+    Raises
+    ------
+    RunExistsError
+        If the run exists and ``overwrite`` is false (nothing is read or written).
+    MissingDataError
+        If a run to use is missing.
+    InputDataError
+        For unusable inputs (see the module's description).
+    PartialReconstructionError
+        When some segments failed (the others are stored).
+    NumericalError
+        When every segment failed (nothing is stored).
+    """
+    from recon.latent import PoseSpace
+    from recon.reconstruct import (
+        TEMPORAL_VARIANTS,
+        ReconstructionOptions,
+        iter_segments,
+        plan_segments,
+    )
+    from recon.reconstruction_io import ReconstructionShape, ReconstructionWriter
+
+    options = options or ReconstructionOptions()
+    if int(step) < 1:
+        raise ValueError(f"step must be >= 1, got {step}")
+    path = Path(session_path)
+    name = options.variant if name is None else name
+    check_run_name(name, kind="reconstruction", file=path)
+    with Session.open(path) as session:
+        if name in session.runs("reconstruction") and not overwrite:
+            raise RunExistsError(f"session '{path}' already has a reconstruction run '{name}'; pass --overwrite "
+                                 "to replace it or --name for another")
+        detections_path = session.run_path("detection", detections_run)
+        skeleton_path = session.run_path("skeleton", skeleton_run)
+        calibration_path = session.run_path("calibration", calibration_run)
+        inputs = _read_inputs(session, path, detections_path, skeleton_path, calibration_path, start, stop,
+                              int(step), options.confidence_threshold)
+    skeleton, cameras = inputs.skeleton, inputs.cameras
+    valid = np.isfinite(inputs.uv).all(-1) & (inputs.confidence > options.confidence_threshold)
+    plan = plan_segments(len(inputs.frames), options.segment_frames, options.overlap_frames)
+    space = PoseSpace.create(skeleton)
+    shape = ReconstructionShape(inputs.frames, tuple((a, b) for a, b, _, _ in plan), space.n_state,
+                                skeleton.n_joints, skeleton.n_bones, skeleton.n_markers, len(cameras),
+                                options.em.max_iterations)
+    temporal = options.variant in TEMPORAL_VARIANTS
+    first, last = int(inputs.frames[0]), int(inputs.frames[-1])
+    parameters = {"detections": detections_path, "skeleton": skeleton_path, "calibration": calibration_path,
+                  "name": name, "variant": options.variant, "start": first, "stop": last + 1, "step": int(step),
+                  "confidence_threshold": options.confidence_threshold, "stop_rule": options.em.stop,
+                  "max_iterations": options.em.max_iterations, "segment_frames": options.segment_frames,
+                  "overlap_frames": options.overlap_frames}
+    log.info("reconstructing %d frames (%d to %d, step %d) of %s with the %s variant in %d segment(s)",
+             len(inputs.frames), first, last, step, detections_path, options.variant, len(plan))
+    began = time.perf_counter()
+    summaries: list[SegmentSummary] = []
+    errors: list[np.ndarray] = []
+    with Session.open(path, "r+") as session:
+        with session.step("reconstruct", parameters) as record:
+            with session.new_run("reconstruction", name, overwrite=overwrite) as run:
+                writer = ReconstructionWriter(run, shape)
+                for segment in iter_segments(skeleton, cameras, inputs.frames, inputs.uv, inputs.confidence,
+                                             inputs.group_lengths, inputs.marker_offsets, options=options,
+                                             progress=progress):
+                    own = slice(segment.start, segment.stop)
+                    rms, count, used = _reprojection(segment.reprojected_px, inputs.uv[own], valid[own])
+                    writer.write_segment(segment, rms, count)
+                    errors.append(used)
+                    summaries.append(SegmentSummary(int(inputs.frames[segment.start]),
+                                                    int(inputs.frames[segment.stop - 1]) + 1, segment.iterations,
+                                                    segment.converged, segment.wall_time_s, segment.error))
+                failed = [s for s in summaries if s.error]
+                if len(failed) == len(summaries):
+                    raise NumericalError(f"reconstruction of {path}:{detections_path} failed in every segment, "
+                                         "nothing was written: " + "; ".join(s.error or "" for s in failed))
+                wall = time.perf_counter() - began
+                writer.finish({
+                    "variant": options.variant, "method": METHODS[options.variant],
+                    "detections_run": detections_path, "skeleton_run": skeleton_path,
+                    "calibration_run": calibration_path, "confidence_threshold": options.confidence_threshold,
+                    "start_frame": first, "stop_frame": last + 1, "step": int(step),
+                    "stop_rule": options.em.stop if temporal else "none (per-frame variant)",
+                    "parameter_tolerance": options.em.parameter_tolerance,
+                    "likelihood_tolerance": options.em.likelihood_tolerance,
+                    "max_iterations": options.em.max_iterations, "segment_frames": options.segment_frames,
+                    "overlap_frames": options.overlap_frames, "initial_variance": options.initial_variance,
+                    "uncertainty": UNCERTAINTY if temporal else NO_UNCERTAINTY, "wall_time_s": wall,
+                    "failed_segments": len(failed), "skeleton": skeleton.name,
+                    "state_names": space.state_names(), "joint_names": list(skeleton.joint_names),
+                    "bone_names": list(skeleton.bone_names), "marker_names": list(skeleton.marker_names),
+                    "camera_names": list(cameras.names), "missing_markers": list(inputs.missing_markers)})
+            if failed:
+                record.parameters["failed_segments"] = [[s.start_frame, s.stop_frame] for s in failed]
+            record.add_output(run.path)
+    used = np.concatenate(errors) if errors else np.zeros(0, np.float32)
+    reprojection = ((float(np.median(used)), float(np.percentile(used, 95))) if used.size
+                    else (float("nan"), float("nan")))
+    outcome = ReconstructionOutcome(run.path, options.variant, METHODS[options.variant], inputs.frames, int(step),
+                                    tuple(summaries), time.perf_counter() - began, reprojection,
+                                    int(valid.sum()), tuple(cameras.names), inputs.missing_markers)
+    if failed:
+        ranges = "; ".join(f"frames {s.start_frame}-{s.stop_frame - 1}: {s.error}" for s in failed)
+        raise PartialReconstructionError(
+            f"{len(failed)} of {len(summaries)} segments of the reconstruction failed ({ranges}); the other "
+            f"segments are stored in {path}:{run.path}, the failed frames are NaN there (see segments/error)",
+            outcome)
+    return outcome
+
+
+def read_truth_errors(session_path: str | os.PathLike[str], run: str, truth: str = "sim") -> np.ndarray:
+    """(T, J) mm: distance of a reconstruction's joints from a simulation's true joints.
+
+    Raises
+    ------
+    MissingDataError
+        If the session has no ``/ground_truth/<truth>`` (not a simulation).
+    """
+    from recon.reconstruction_io import read_reconstruction
+
+    with Session.open(session_path) as session:
+        base = session.run_path("reconstruction", run.rsplit("/", 1)[-1])
+        if not session.has(f"/ground_truth/{truth}/joints"):
+            raise MissingDataError(f"session '{session_path}' has no /ground_truth/{truth}: it is not a simulation")
+        stored = read_reconstruction(session, base.rsplit("/", 1)[1])
+        truth_frames = session.read_array(f"/ground_truth/{truth}/frame").data
+        joints = session.read_array(f"/ground_truth/{truth}/joints").data
+    index = np.clip(np.searchsorted(truth_frames, stored.frames), 0, len(truth_frames) - 1)
+    if not np.array_equal(truth_frames[index], stored.frames):
+        raise MissingDataError(f"session '{session_path}': /ground_truth/{truth} lacks frames of {base}")
+    return np.linalg.norm(stored.joints - joints[index], axis=-1)
