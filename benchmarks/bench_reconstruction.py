@@ -282,7 +282,8 @@ def _real_session(work: Path) -> Path:
     return session
 
 
-def _real_one(session: Path, run: str, start: int, stop: int, step: int, variant: str, leave_out: int | None) -> dict:
+def _real_one(session: Path, run: str, start: int, stop: int, step: int, variant: str, leave_out: int | None,
+              em=None) -> dict:
     from detect.session_io import read_detections
     from lab.session import Session
     from recon.camera import CameraSet
@@ -308,8 +309,8 @@ def _real_one(session: Path, run: str, start: int, stop: int, step: int, variant
     if leave_out is not None:
         used_conf[:, leave_out] = 0.0
     started = time.perf_counter()
-    result = reconstruct(skeleton, cameras, frames, uv, used_conf, lengths, offsets,
-                         options=ReconstructionOptions(variant=variant))
+    options = ReconstructionOptions(variant=variant) if em is None else ReconstructionOptions(variant=variant, em=em)
+    result = reconstruct(skeleton, cameras, frames, uv, used_conf, lengths, offsets, options=options)
     wall = time.perf_counter() - started
     confident = np.isfinite(uv[..., 0]) & (conf > 0.9)
     error = np.linalg.norm(result.reprojected_px - uv, axis=-1)                              # (T, C, M)

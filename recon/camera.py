@@ -505,13 +505,30 @@ def distort_normalised_torch(xy: torch.Tensor, distortion: torch.Tensor) -> torc
     torch.Tensor
         Distorted normalised coordinates, shape ``(..., xy)``.
     """
-    x, y = xy[..., 0], xy[..., 1]
-    k1, k2, p1, p2, k3 = distortion.unbind(-1)
-    r2 = x * x + y * y
-    radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    x_distorted = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-    y_distorted = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-    return torch.stack([x_distorted, y_distorted], -1)
+    return _distort(xy, _distortion_terms(distortion, -1), -1)
+
+
+def _distortion_terms(distortion: torch.Tensor, dim: int) -> tuple[torch.Tensor, ...]:
+    """``k1, k2, k3, (2 p1, 2 p2), (p2, p1)`` of ``(k1, k2, p1, p2, k3)`` on (kept) axis ``dim``."""
+    return (distortion.narrow(dim, 0, 1), distortion.narrow(dim, 1, 1), distortion.narrow(dim, 4, 1),
+            2 * distortion.narrow(dim, 2, 2), distortion.narrow(dim, 2, 2).flip(dim))
+
+
+def _distort(xy: torch.Tensor, terms: tuple[torch.Tensor, ...], dim: int,
+             radius_mask: torch.Tensor | None = None) -> torch.Tensor:
+    """The distortion polynomial on ``xy`` with x, y on axis ``dim`` (a new array); ``terms``
+    from :func:`_distortion_terms`; ``radius_mask`` (0 or NaN, shaped like ``r2``) adds NaNs."""
+    k1, k2, k3, tangential_doubled, tangential_swapped = terms
+    squares = xy * xy
+    r2 = squares.narrow(dim, 0, 1) + squares.narrow(dim, 1, 1)
+    if radius_mask is not None:
+        r2 = r2.add_(radius_mask)
+    radial = torch.addcmul(k1, r2, torch.addcmul(k2, r2, k3))
+    radial = torch.addcmul(r2.new_ones(()), r2, radial)  # 1 + r2 (k1 + r2 (k2 + r2 k3))
+    # x_d = x radial + 2 p1 x y + p2 (r2 + 2 x^2),  y_d = y radial + 2 p2 x y + p1 (r2 + 2 y^2)
+    distorted = torch.add(r2, squares, alpha=2.0).mul_(tangential_swapped)
+    distorted = distorted.addcmul_(xy.narrow(dim, 0, 1) * xy.narrow(dim, 1, 1), tangential_doubled)
+    return distorted.addcmul_(xy, radial)
 
 
 def _distortion_jacobian(xy: torch.Tensor, distortion: torch.Tensor
@@ -538,19 +555,63 @@ def _tensors_for(cameras: CameraLike | CameraTensors, like: torch.Tensor) -> Cam
     raise TypeError(f"expected Camera, CameraSet or CameraTensors; got {type(cameras)}")
 
 
+#: Points per chunk of :func:`project_torch`: the work arrays of one chunk stay in the CPU cache.
+_PROJECTION_CHUNK = 16384
+
+
+def _point_last(parameters: CameraTensors) -> tuple[torch.Tensor, ...]:
+    """Camera parameters for :func:`_pinhole_last`: rotation rows ``(C * 3, 3)``, translation
+    ``(C * 3, 1)``, focal length and principal point ``(C, 2, 1)``, distortion terms."""
+    return (parameters.rotation.reshape(-1, 3), parameters.translation_mm.reshape(-1, 1),
+            parameters.focal_px.unsqueeze(-1), parameters.principal_point_px.unsqueeze(-1),
+            *_distortion_terms(parameters.distortion.unsqueeze(-1), -2))
+
+
+def _pinhole_last(points_mm: torch.Tensor, constants: tuple[torch.Tensor, ...], exact: bool
+                  ) -> tuple[torch.Tensor, ...]:
+    """Project (S, 3) points with the point axis last: uv ``(C, 2, S)`` px (NaN behind a camera)
+    and depth ``(C, S)`` mm; with ``exact`` also ``in_front``, the depth made safe to divide by
+    and the normalised ``(C, 2, S)``, via ``torch.where`` (zero gradients behind a camera).
+    Without (no autograd graph), the same uv come from dividing by the raw depth and, unless
+    all depths are positive, adding ``0 * log(sign(depth))`` (0 in front, else NaN) to ``r2``:
+    no slow boolean kernels."""
+    rotation, translation, focal, principal = constants[:4]
+    camera_frame = torch.addmm(translation, rotation, points_mm.t())
+    camera_frame = camera_frame.view(len(rotation) // 3, 3, points_mm.shape[0])
+    depth = camera_frame[:, 2:]
+    if not exact:
+        all_in_front = depth.numel() == 0 or bool(depth.min() > 0)
+        behind = None if all_in_front else depth.sign().log_().mul_(0.0)
+        distorted = _distort(camera_frame[:, :2] / depth, constants[4:], -2, behind)
+        return distorted.mul_(focal).add_(principal), depth[:, 0]
+    in_front = depth > 0
+    safe_depth = torch.where(in_front, depth, 1.0)
+    normalised = camera_frame[:, :2] / safe_depth
+    uv = _distort(normalised, constants[4:], -2).mul_(focal).add_(principal)
+    return (torch.where(in_front, uv, float("nan")), depth[:, 0], in_front[:, 0],
+            safe_depth[:, 0], normalised)
+
+
+def _transpose_into(array: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+    """Copy a point-last ``(k..., S)`` array into ``out`` of shape ``(S, k...)``; differentiable.
+    Few rows go through a channels-last copy, a blocked transpose, about twice as fast."""
+    source = array.flatten(0, -2)
+    rows, count = source.shape
+    target = out.view(count, rows)
+    if rows > 16:
+        target.copy_(source.t())
+    else:
+        target.view(1, count, 1, rows).permute(0, 3, 1, 2).copy_(source.view(1, rows, count, 1))
+    return out
+
+
 def _pinhole(points_mm: torch.Tensor, parameters: CameraTensors
              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """(uv px NaN behind, depth mm, in front, depth made safe to divide by, normalised xy)."""
-    camera_frame = torch.einsum("cij,...j->...ci", parameters.rotation, points_mm) \
-        + parameters.translation_mm
-    depth = camera_frame[..., 2]
-    in_front = depth > 0
-    safe_depth = torch.where(in_front, depth, torch.ones_like(depth))
-    normalised = camera_frame[..., :2] / safe_depth[..., None]
-    distorted = distort_normalised_torch(normalised, parameters.distortion)
-    uv = distorted * parameters.focal_px + parameters.principal_point_px
-    uv = torch.where(in_front[..., None], uv, torch.full_like(uv, float("nan")))
-    return uv, depth, in_front, safe_depth, normalised
+    """(uv px NaN behind, depth mm, in front, depth made safe to divide by, normalised xy),
+    shaped ``(..., camera, xy)`` and ``(..., camera)``, differentiable (one chunk)."""
+    outputs = _pinhole_last(points_mm.reshape(-1, 3), _point_last(parameters), exact=True)
+    return tuple(_transpose_into(x, x.new_empty(points_mm.shape[:-1] + x.shape[:-1]))
+                 for x in outputs)
 
 
 def project_torch(points_mm: torch.Tensor,
@@ -572,11 +633,28 @@ def project_torch(points_mm: torch.Tensor,
         ``(..., camera)`` mm. Points with depth <= 0 (behind a camera) project to NaN; their
         gradients are zero (not NaN) if the NaNs are masked out with ``torch.where`` or
         boolean indexing before reducing.
+
+    Notes
+    -----
+    Points go in chunks of ``_PROJECTION_CHUNK`` with the point axis last (one matrix product
+    to the camera frames, elementwise work on contiguous arrays), transposed into the outputs.
     """
     if not points_mm.is_floating_point():
         raise TypeError(f"points_mm must be a floating-point tensor; got {points_mm.dtype}")
     parameters = _tensors_for(cameras, points_mm)
-    uv, depth, _, _, _ = _pinhole(points_mm, parameters)
+    constants = _point_last(parameters)
+    exact = torch.is_grad_enabled() and (points_mm.requires_grad or any(
+        getattr(parameters, name).requires_grad for name in _STACKED_FIELDS))
+    flat, count = points_mm.reshape(-1, 3), parameters.rotation.shape[0]
+    uv = depth = None
+    for start in range(0, max(flat.shape[0], 1), _PROJECTION_CHUNK):
+        stop = start + _PROJECTION_CHUNK
+        chunk_uv, chunk_depth = _pinhole_last(flat[start:stop], constants, exact)[:2]
+        if uv is None:
+            uv = chunk_uv.new_empty(points_mm.shape[:-1] + (count, 2))
+            depth = chunk_depth.new_empty(points_mm.shape[:-1] + (count,))
+        _transpose_into(chunk_uv, uv.view(-1, count, 2)[start:stop])
+        _transpose_into(chunk_depth, depth.view(-1, count)[start:stop])
     if isinstance(cameras, Camera):
         return TorchProjection(uv[..., 0, :], depth[..., 0])
     return TorchProjection(uv, depth)

@@ -29,6 +29,26 @@ _ERF_GAIN = math.sqrt(math.pi) / 2.0
 INVERSE_CLAMP = 0.9
 
 
+#: States per chunk of :meth:`PoseSpace.to_pose`.
+_CHUNK_STATES = 2048
+
+
+def _columns(array: torch.Tensor, index: torch.Tensor | slice) -> torch.Tensor:
+    """``array[:, index]``: a view for a slice, else a new array, from ``index_select``
+    without an autograd graph and from advanced indexing with one (``index_select``'s
+    backward, a parallel scatter, stalls on a busy machine)."""
+    if isinstance(index, slice) or (torch.is_grad_enabled() and array.requires_grad):
+        return array[:, index]
+    return array.index_select(1, index)
+
+
+def _index_or_slice(index: np.ndarray, device: torch.device) -> torch.Tensor | slice:
+    """``index`` as a slice where it is a contiguous range, else as a tensor."""
+    if len(index) and np.array_equal(index, np.arange(index[0], index[0] + len(index))):
+        return slice(int(index[0]), int(index[0]) + len(index))
+    return torch.as_tensor(index, device=device)
+
+
 @dataclass(frozen=True, eq=False)
 class PoseSpace:
     """Latent state <-> pose for one skeleton and one set of rotation limits.
@@ -57,7 +77,7 @@ class PoseSpace:
     bounded: np.ndarray
 
     @classmethod
-    def create(cls, skeleton: Skeleton, limits: np.ndarray | None = None) -> "PoseSpace":
+    def create(cls, skeleton: Skeleton, limits: np.ndarray | None = None) -> PoseSpace:
         """Build the pose space.
 
         Parameters
@@ -124,14 +144,43 @@ class PoseSpace:
         """
         if z.shape[-1] != self.n_state:
             raise ValueError(f"expected (..., {self.n_state}) latent states, got {tuple(z.shape)}")
-        centre, half, bounded = self._constants(z)
-        free = z[..., 3:]
-        values = torch.where(bounded, centre + half * torch.erf(_ERF_GAIN * free),
-                             ROTATION_SCALE_RAD * free)
-        flat = torch.zeros(z.shape[:-1] + (self.skeleton.n_bones * 3,), dtype=z.dtype, device=z.device)
-        index = torch.as_tensor(np.array(self.free_flat_index), device=z.device)
-        flat = flat.index_copy(-1, index, values)
-        return ROOT_SCALE_MM * z[..., :3], flat.reshape(z.shape[:-1] + (self.skeleton.n_bones, 3))
+        bounded_column, centre, half, unbounded_column, assemble = self._pose_tables(z)
+        # bounded components c + h erf(g z), unbounded (pi/2) z, then one gather places them
+        # (and a zero column for the fixed ones) in the flattened (B * 3) rotations, in chunks
+        # of states that keep the work arrays in the CPU cache
+        states = z.reshape(-1, self.n_state)
+        rotations = z.new_empty((states.shape[0], self.skeleton.n_bones * 3))
+        for start in range(0, states.shape[0], _CHUNK_STATES):
+            stop = start + _CHUNK_STATES
+            free = states[start:stop, 3:]
+            bounded = torch.addcmul(centre, half, torch.erf(_columns(free, bounded_column) * _ERF_GAIN))
+            unbounded = _columns(free, unbounded_column) * ROTATION_SCALE_RAD
+            pieces = torch.cat([free.new_zeros((free.shape[0], 1)), bounded, unbounded], dim=1)
+            if torch.is_grad_enabled() and pieces.requires_grad:
+                rotations[start:stop] = pieces[:, assemble]
+            else:
+                torch.index_select(pieces, 1, assemble, out=rotations[start:stop])
+        return ROOT_SCALE_MM * z[..., :3], rotations.view(z.shape[:-1] + (self.skeleton.n_bones, 3))
+
+    def _pose_tables(self, like: torch.Tensor) -> tuple[torch.Tensor | slice, ...]:
+        """For :meth:`to_pose`, cached per dtype and device: the free columns of the bounded
+        components (a slice if contiguous) with their centres and half ranges, those of the
+        unbounded ones, and the source column (0 = zero, then bounded, then unbounded) of
+        every flattened rotation."""
+        cache = self.__dict__.setdefault("_pose_table_cache", {})
+        key = (like.dtype, like.device)
+        if key not in cache:
+            bounded = np.flatnonzero(self.bounded)
+            unbounded = np.flatnonzero(~self.bounded)
+            source = np.zeros(self.skeleton.n_bones * 3, dtype=np.int64)
+            source[self.free_flat_index[bounded]] = 1 + np.arange(len(bounded))
+            source[self.free_flat_index[unbounded]] = 1 + len(bounded) + np.arange(len(unbounded))
+            cache[key] = (_index_or_slice(bounded, like.device),
+                          torch.tensor(self.centre[bounded], dtype=like.dtype, device=like.device),
+                          torch.tensor(self.half_range[bounded], dtype=like.dtype, device=like.device),
+                          _index_or_slice(unbounded, like.device),
+                          torch.as_tensor(source, device=like.device))
+        return cache[key]
 
     def from_pose(self, root_position: torch.Tensor, rotations: torch.Tensor,
                   clamp: float = INVERSE_CLAMP) -> torch.Tensor:

@@ -23,26 +23,66 @@ MIRROR_ROTATION_VECTOR.setflags(write=False)
 
 
 
+def rotation_matrix_along(rvec: torch.Tensor, dim: int = -1) -> torch.Tensor:
+    """Rodrigues' formula with the vector components on any axis, for batched kinematics.
+
+    Parameters
+    ----------
+    rvec
+        Rotation vectors (axis times angle), rad, with their x, y, z components on axis
+        ``dim``, e.g. ``(..., xyz)`` for ``dim=-1`` or ``(bone, xyz, pose)`` for ``dim=1``.
+    dim
+        The component axis.
+
+    Returns
+    -------
+    torch.Tensor
+        Rotation matrices with their row and column axes in place of ``dim`` (``(..., 3, 3)``
+        for ``dim=-1``, ``(bone, 3, 3, pose)`` for ``dim=1``); same dtype and device.
+
+    Notes
+    -----
+    ``R = cos(t) I + (sin(t)/t) [r]x + ((1 - cos t)/t**2) r r^T`` with ``t = |r|``. When
+    autograd records a graph through ``rvec``, the diagonal is ``1 - t**2 (1 - cos t)/t**2``
+    and below ``t**2 = 1e-8`` the two ratios use their series ``1 - t**2/6`` and
+    ``1/2 - t**2/24`` (the next terms are below half an ulp there), so the map and its
+    gradient are finite and exact at ``r = 0``. Without a graph the closed form is used with
+    ``t**2`` floored at 1e-300, which is exactly the identity at 0 and elsewhere agrees with
+    the series to about 1e-16 (the ratios only multiply terms of size ``t**2``).
+    """
+    dim = dim % rvec.dim()
+    theta_squared = (rvec * rvec).sum(dim)
+    if torch.is_grad_enabled() and rvec.requires_grad:
+        small = theta_squared < _SMALL_ANGLE_SQUARED
+        safe_theta_squared = torch.where(small, 1.0, theta_squared)
+        theta = torch.sqrt(safe_theta_squared)
+        sin_ratio = torch.where(small, torch.mul(theta_squared, -1.0 / 6.0).add_(1.0),
+                                torch.sin(theta) / theta)
+        cos_ratio = torch.where(small, torch.mul(theta_squared, -1.0 / 24.0).add_(0.5),
+                                (1.0 - torch.cos(theta)) / safe_theta_squared)
+        diagonal = torch.mul(cos_ratio, theta_squared).neg_().add_(1.0)
+    else:
+        safe_theta_squared = theta_squared.clamp_min(1e-300)
+        theta = safe_theta_squared.sqrt()
+        diagonal = theta.cos()
+        sin_ratio = theta.sin().div_(theta)
+        cos_ratio = (1.0 - diagonal).div_(safe_theta_squared)
+    axis_part = sin_ratio.unsqueeze(dim) * rvec
+    ax, ay, az = axis_part.unbind(dim)
+    nx, ny, nz = (-axis_part).unbind(dim)
+    matrices = torch.stack([diagonal, nz, ay, az, diagonal, nx, ny, ax, diagonal], dim)
+    return torch.addcmul(matrices.unflatten(dim, (3, 3)),
+                         (cos_ratio.unsqueeze(dim) * rvec).unsqueeze(dim + 1), rvec.unsqueeze(dim))
+
+
 def rotation_matrix_from_rvec_torch(rvec: torch.Tensor) -> torch.Tensor:
     """Rodrigues' formula, differentiable everywhere (Taylor series near the identity).
 
     Takes rotation vectors (axis times angle) of shape ``(..., xyz)``, rad, and returns
-    rotation matrices of shape ``(..., 3, 3)`` with the same dtype and device.
+    rotation matrices of shape ``(..., 3, 3)`` with the same dtype and device
+    (:func:`rotation_matrix_along` with ``dim=-1``).
     """
-    theta_squared = (rvec * rvec).sum(-1)
-    small = theta_squared < _SMALL_ANGLE_SQUARED
-    safe_theta_squared = torch.where(small, torch.ones_like(theta_squared), theta_squared)
-    theta = torch.sqrt(safe_theta_squared)
-    sin_ratio = torch.where(small, 1 - theta_squared / 6 + theta_squared**2 / 120,
-                            torch.sin(theta) / theta)
-    cos_ratio = torch.where(small, 0.5 - theta_squared / 24 + theta_squared**2 / 720,
-                            (1 - torch.cos(theta)) / safe_theta_squared)
-    rx, ry, rz = rvec.unbind(-1)
-    zero = torch.zeros_like(rx)
-    skew = torch.stack([zero, -rz, ry, rz, zero, -rx, -ry, rx, zero], -1)
-    skew = skew.reshape(*rvec.shape[:-1], 3, 3)
-    identity = torch.eye(3, dtype=rvec.dtype, device=rvec.device)
-    return identity + sin_ratio[..., None, None] * skew + cos_ratio[..., None, None] * (skew @ skew)
+    return rotation_matrix_along(rvec, -1)
 
 
 def rotation_matrix_from_rvec(rvec: ArrayLike) -> np.ndarray:
