@@ -160,9 +160,9 @@ def observation_variance_update(measure: MeasurementFunction, smoothed: Smoother
         points = cubature_points(means[rows], factor)                      # (k, 2n, n)
         k, p2, _ = points.shape
         predicted = measure(points.reshape(k * p2, n)).reshape(k, p2, d)
-        squared = (y[rows, None, :] - predicted) ** 2
-        usable = mask[rows] & torch.isfinite(predicted).all(1)             # (k, d)
-        total += torch.where(usable[:, None, :], squared, 0.0).mean(1).sum(0)
+        expected = ((y[rows, None, :] - predicted) ** 2).mean(1)             # (k, d); NaN if a point is
+        usable = mask[rows] & torch.isfinite(expected)                       # behind a camera
+        total += torch.where(usable, expected, 0.0).sum(0)
         counts += usable.sum(0)
     updated = torch.where(counts > 0, total / counts.clamp_min(1), previous)
     return updated.clamp_min(MIN_OBSERVATION_VARIANCE)

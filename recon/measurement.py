@@ -115,3 +115,46 @@ class MarkerObservationModel:
         """``h``: (N, n) states -> (N, d) flattened normalised (camera, marker, xy) positions."""
         _, markers = self.geometry(z)
         return self.project_markers(markers).reshape(z.shape[:-1] + (self.n_observations,))
+
+    def _native_positions(self, entries: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Positions of (camera, marker, xy) entries in the projection's native (marker, camera, xy)
+        layout, and each entry's pixel-to-normalised scale."""
+        C, M, _ = self.observation_shape
+        entries = torch.as_tensor(entries, dtype=torch.long)
+        camera, rest = entries // (2 * M), entries % (2 * M)
+        native = (rest // 2) * (2 * C) + camera * 2 + rest % 2
+        scale = (1.0 / self._half_size).reshape(-1)[camera * 2 + rest % 2]
+        return native, scale
+
+    def in_native_order(self, entries: torch.Tensor) -> torch.Tensor:
+        """The same (camera, marker, xy) entries, reordered as the projection lays them out
+        (marker, camera, xy): with every entry kept, :meth:`selected` then needs no gather."""
+        entries = torch.as_tensor(entries, dtype=torch.long)
+        native, _ = self._native_positions(entries)
+        return entries[torch.argsort(native)]
+
+    def selected(self, entries: torch.Tensor):
+        """``h`` restricted to some observation entries, in the order given.
+
+        Parameters
+        ----------
+        entries
+            (k,) indices into the flattened (camera, marker, xy) observation vector (see
+            :meth:`in_native_order` for the cheapest order).
+
+        Returns
+        -------
+        callable
+            (N, n) states -> (N, k) the normalised positions of those entries.
+        """
+        native, scale = self._native_positions(entries)
+        identity = len(native) == self.n_observations and bool((native == torch.arange(len(native))).all())
+
+        def measure(z: torch.Tensor) -> torch.Tensor:
+            _, markers = self.geometry(z)
+            flat = project_torch(markers, self._camera_tensors).uv_px.reshape(z.shape[:-1] + (-1,))
+            if not identity:
+                flat = flat[..., native]
+            return torch.addcmul(torch.full((), -1.0, dtype=flat.dtype), flat, scale)
+
+        return measure

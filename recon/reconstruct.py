@@ -320,12 +320,11 @@ def _temporal_segment(problem: _SegmentProblem, owned: slice, options: Reconstru
     keep = observed_frames.any(0)
     if not bool(keep.any()):
         raise InputDataError("no confident detection in these frames")
-    keep_index = torch.nonzero(keep)[:, 0]
+    keep_index = model.in_native_order(torch.nonzero(keep)[:, 0])     # the projection's own layout
     y_frames, observed_frames = y_frames[:, keep_index], observed_frames[:, keep_index]
     d = len(keep_index)
 
-    def measure(z: torch.Tensor) -> torch.Tensor:
-        return model(z)[:, keep_index]
+    measure = model.selected(keep_index)
 
     # chains smoothed side by side (shared Q and R, each its own prior), padded to one length
     chains = plan_chains(T, options.chain_frames, options.chain_overlap)

@@ -144,3 +144,19 @@ def test_bad_inputs_are_refused(simulated) -> None:
                     truth["marker_offsets"])
     with pytest.raises(ValueError, match="variant"):
         ReconstructionOptions(variant="magic")  # type: ignore[arg-type]
+
+
+def test_selected_measurement_entries_match_the_full_observation_vector(simulated) -> None:
+    skeleton, cameras, _, truth = simulated
+    model = MarkerObservationModel.create(PoseSpace.create(skeleton), cameras, truth["group_lengths"],
+                                          truth["marker_offsets"])
+    z = torch.tensor(np.random.default_rng(2).normal(scale=0.2, size=(5, model.n_state)))
+    entries = torch.tensor([0, 1, 7, 86, 87, 150, model.n_observations - 1])
+    with torch.no_grad():
+        np.testing.assert_allclose(model.selected(entries)(z).numpy(), model(z)[:, entries].numpy(), atol=1e-14)
+        # and the layout is (camera, marker, xy) of normalised pixels
+        full = model(z).reshape(5, *model.observation_shape)
+        uv = model.to_pixels(full)
+        geometry, markers = model.geometry(z)
+    from recon.camera import project
+    np.testing.assert_allclose(uv.numpy(), project(markers.numpy(), cameras).transpose(0, 2, 1, 3), atol=1e-9)
