@@ -97,7 +97,7 @@ def _reference_update_seconds(model, y, observed, smoothed_mean, smoothed_cov, s
     return statistics.median(times)
 
 
-def _speed_one(frames: int, chain_frames: int, profile: bool) -> dict:
+def _speed_one(frames: int, chain_frames: int, chain_overlap: int, profile: bool) -> dict:
     import torch
 
     from recon.em import EMOptions
@@ -108,7 +108,8 @@ def _speed_one(frames: int, chain_frames: int, profile: bool) -> dict:
         path = _simulate(Path(tmp), frames, 21, 0)
         cameras, det, truth = _load_sim(path)
     skeleton = load_skeleton("acm-rodent")
-    options = ReconstructionOptions(variant="acm", chain_frames=chain_frames, em=EMOptions())
+    options = ReconstructionOptions(variant="acm", chain_frames=chain_frames, chain_overlap=chain_overlap,
+                                    em=EMOptions())
     profiler = cProfile.Profile() if profile else None
     started = time.perf_counter()
     if profiler:
@@ -120,7 +121,7 @@ def _speed_one(frames: int, chain_frames: int, profile: bool) -> dict:
     wall = time.perf_counter() - started
     seg = result.segments[0]
     error = np.linalg.norm(result.joints - truth["joints"], axis=-1)
-    out = {"frames": frames, "chain_frames": chain_frames, "wall_s": wall, "em_iterations": seg.iterations,
+    out = {"frames": frames, "chain_frames": chain_frames, "chain_overlap": chain_overlap, "wall_s": wall, "em_iterations": seg.iterations,
            "e_steps": seg.iterations + 1, "em_wall_s": wall,
            "ms_per_step_iteration": wall / (frames * (seg.iterations + 1)) * 1e3,
            "joint_error_median_mm": float(np.median(error)),
@@ -149,8 +150,9 @@ def _speed_one(frames: int, chain_frames: int, profile: bool) -> dict:
 def speed(args: argparse.Namespace) -> None:
     runs = []
     for r in range(args.repeats):
-        spec = json.dumps({"frames": args.frames, "chain_frames": args.chain_frames, "profile": r == 0})
-        done = subprocess.run([sys.executable, __file__, "one-speed", spec], capture_output=True, text=True)
+        spec = json.dumps({"frames": args.frames, "chain_frames": args.chain_frames,
+                           "chain_overlap": args.chain_overlap, "profile": r == 0})
+        done = subprocess.run([sys.executable, __file__, "one-speed", spec], capture_output=True, text=True, check=False)
         if done.returncode != 0:
             print(done.stderr[-3000:])
             raise SystemExit(1)
@@ -220,11 +222,11 @@ def _metrics(skeleton, result, truth, valid) -> dict:
 
 
 def _accuracy_one(frames: int, seed: int) -> list[dict]:
+    from detect.session_io import read_labels
+    from lab.session import Session
     from recon.learn import learn_skeleton
     from recon.reconstruct import ReconstructionOptions, reconstruct
     from recon.skeleton import load_skeleton
-    from detect.session_io import read_labels
-    from lab.session import Session
 
     skeleton = load_skeleton("acm-rodent")
     rows = []
@@ -251,7 +253,7 @@ def accuracy(args: argparse.Namespace) -> None:
     for seed in range(1, args.seeds + 1):
         done = subprocess.run([sys.executable, __file__, "one-accuracy", json.dumps({"frames": args.frames,
                                                                                      "seed": seed})],
-                              capture_output=True, text=True)
+                              capture_output=True, text=True, check=False)
         if done.returncode != 0:
             print(done.stderr[-3000:])
             raise SystemExit(1)
@@ -286,7 +288,6 @@ def _real_one(session: Path, run: str, start: int, stop: int, step: int, variant
               em=None) -> dict:
     from detect.session_io import read_detections
     from lab.session import Session
-    from recon.camera import CameraSet
     from recon.reconstruct import ReconstructionOptions, reconstruct
     from recon.session_io import read_calibration, read_learned_skeleton
     from recon.skeleton import Skeleton
@@ -348,10 +349,11 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--chain-frames", type=int, default=0)
+    parser.add_argument("--chain-overlap", type=int, default=30)
     args = parser.parse_args()
     if args.mode == "one-speed":
         spec = json.loads(args.spec)
-        print(json.dumps(_speed_one(spec["frames"], spec["chain_frames"], spec["profile"])))
+        print(json.dumps(_speed_one(spec["frames"], spec["chain_frames"], spec["chain_overlap"], spec["profile"])))
     elif args.mode == "one-accuracy":
         spec = json.loads(args.spec)
         for row in _accuracy_one(spec["frames"], spec["seed"]):

@@ -291,8 +291,8 @@ def unscented_filter(measure: MeasurementFunction, observations: torch.Tensor, o
         predicted = p + q
         factor, jitter = robust_cholesky(predicted, f"filter step {t + 1}")
         max_jitter = max(max_jitter, jitter)
-        if not any_observed[t]:
-            m, p = m, symmetrise(factor @ factor.transpose(-1, -2))
+        if not any_observed[t]:                   # a pure prediction: the mean stays, P grows by Q
+            p = symmetrise(factor @ factor.transpose(-1, -2))
             means[:, t + 1], covariances[:, t + 1] = m, p
             continue
         points = cubature_points(m, factor)                              # (K, 2n, n)

@@ -157,6 +157,6 @@ def test_selected_measurement_entries_match_the_full_observation_vector(simulate
         # and the layout is (camera, marker, xy) of normalised pixels
         full = model(z).reshape(5, *model.observation_shape)
         uv = model.to_pixels(full)
-        geometry, markers = model.geometry(z)
+        _, markers = model.geometry(z)
     from recon.camera import project
     np.testing.assert_allclose(uv.numpy(), project(markers.numpy(), cameras).transpose(0, 2, 1, 3), atol=1e-9)
