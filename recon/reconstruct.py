@@ -364,7 +364,8 @@ def _temporal_segment(problem: _SegmentProblem, owned: slice, options: Reconstru
 
 def _per_frame_segment(problem: _SegmentProblem, owned: slice, options: ReconstructionOptions) -> dict:
     track = problem.per_frame_fit(options)
-    z = problem.space.from_pose(torch.tensor(track.root_position), torch.tensor(track.rotations), clamp=1.0)
+    # the state of each fitted pose; a component exactly on its limit maps to a large finite value
+    z = problem.space.from_pose(torch.tensor(track.root_position), torch.tensor(track.rotations), clamp=1.0 - 1e-12)
     out = _finish(problem, owned, z, None, options)
     # keep the fitted pose itself (from_pose's erfinv saturates exactly at a limit)
     out["joints"] = track.joints[owned]

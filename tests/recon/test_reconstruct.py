@@ -92,7 +92,7 @@ def test_variants_order_and_limits(simulated, acm) -> None:
     errors = {"acm": np.median(np.linalg.norm(acm.joints - truth["joints"], axis=-1))}
     for variant in ("temporal", "joint-angle", "naive"):
         result = _run(simulated, variant)
-        assert np.isfinite(result.joints).all(), variant
+        assert np.isfinite(result.joints).all() and np.isfinite(result.state_mean).all(), variant
         errors[variant] = np.median(np.linalg.norm(result.joints - truth["joints"], axis=-1))
     assert errors["acm"] <= errors["joint-angle"] + 0.2
     assert max(errors.values()) < 8.0, errors
