@@ -34,6 +34,7 @@ import torch
 
 from lab.errors import InputDataError
 from recon.rotations import rotation_matrix_from_rvec, rvec_from_rotation_matrix
+from recon.tensor_layout import transpose_into
 
 logger = logging.getLogger(__name__)
 
@@ -592,25 +593,12 @@ def _pinhole_last(points_mm: torch.Tensor, constants: tuple[torch.Tensor, ...], 
             safe_depth[:, 0], normalised)
 
 
-def _transpose_into(array: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
-    """Copy a point-last ``(k..., S)`` array into ``out`` of shape ``(S, k...)``; differentiable.
-    Few rows go through a channels-last copy, a blocked transpose, about twice as fast."""
-    source = array.flatten(0, -2)
-    rows, count = source.shape
-    target = out.view(count, rows)
-    if rows > 16:
-        target.copy_(source.t())
-    else:
-        target.view(1, count, 1, rows).permute(0, 3, 1, 2).copy_(source.view(1, rows, count, 1))
-    return out
-
-
 def _pinhole(points_mm: torch.Tensor, parameters: CameraTensors
              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """(uv px NaN behind, depth mm, in front, depth made safe to divide by, normalised xy),
     shaped ``(..., camera, xy)`` and ``(..., camera)``, differentiable (one chunk)."""
     outputs = _pinhole_last(points_mm.reshape(-1, 3), _point_last(parameters), exact=True)
-    return tuple(_transpose_into(x, x.new_empty(points_mm.shape[:-1] + x.shape[:-1]))
+    return tuple(transpose_into(x, x.new_empty(points_mm.shape[:-1] + x.shape[:-1]))
                  for x in outputs)
 
 
@@ -653,8 +641,8 @@ def project_torch(points_mm: torch.Tensor,
         if uv is None:
             uv = chunk_uv.new_empty(points_mm.shape[:-1] + (count, 2))
             depth = chunk_depth.new_empty(points_mm.shape[:-1] + (count,))
-        _transpose_into(chunk_uv, uv.view(-1, count, 2)[start:stop])
-        _transpose_into(chunk_depth, depth.view(-1, count)[start:stop])
+        transpose_into(chunk_uv, uv.view(-1, count, 2)[start:stop])
+        transpose_into(chunk_depth, depth.view(-1, count)[start:stop])
     if isinstance(cameras, Camera):
         return TorchProjection(uv[..., 0, :], depth[..., 0])
     return TorchProjection(uv, depth)

@@ -26,22 +26,10 @@ import torch
 
 from recon.rotations import rotation_matrix_along
 from recon.skeleton import Skeleton
+from recon.tensor_layout import transpose_into
 
 #: Poses per chunk of :meth:`KinematicTree.forward` and :meth:`KinematicTree.markers`.
 _CHUNK_POSES = 512
-
-
-def _transpose_into(array: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
-    """Copy a pose-last ``(k..., n)`` array into ``out`` of shape ``(n, k...)``; differentiable.
-    Few rows go through a channels-last copy, a blocked transpose, about twice as fast."""
-    source = array.flatten(0, -2)
-    rows, count = source.shape
-    target = out.view(count, rows)
-    if rows > 16:
-        target.copy_(source.t())
-    else:
-        target.view(1, count, 1, rows).permute(0, 3, 1, 2).copy_(source.view(1, rows, count, 1))
-    return out
 
 
 def _compose(left: torch.Tensor, right: torch.Tensor, out: torch.Tensor | None = None
@@ -109,7 +97,7 @@ class _Workspace:
             out = chunks[0].new_empty(self.batch + shape)
             flat, start = out.view((-1,) + shape), 0
             for chunk in chunks:
-                _transpose_into(_take(chunk, rows), flat[start:start + chunk.shape[-1]])
+                transpose_into(_take(chunk, rows), flat[start:start + chunk.shape[-1]])
                 start += chunk.shape[-1]
         return out
 
@@ -351,7 +339,7 @@ class KinematicTree:
                 carried = carried.addcmul_(column, component.unsqueeze(1))
             if markers is None:
                 markers = carried.new_empty(batch + (n_markers, 3))
-            _transpose_into(carried, markers.view(-1, n_markers, 3)[start:start + n])
+            transpose_into(carried, markers.view(-1, n_markers, 3)[start:start + n])
             start += n
         return markers
 
