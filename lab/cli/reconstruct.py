@@ -52,6 +52,9 @@ def reconstruct(
     max_iterations: Annotated[int, typer.Option("--max-iterations", min=1, help="EM iteration cap.")] = 100,
     segment_frames: Annotated[int, typer.Option("--segment-frames", min=2,
                                                 help="Frames per segment (bounds memory; EM per segment).")] = 5000,
+    chain_frames: Annotated[int, typer.Option("--chain-frames", min=0,
+                                              help="Smooth each segment as chains of this many frames side by "
+                                                   "side, sharing the noise (faster; 0: one chain).")] = 0,
     name: Annotated[Optional[str], typer.Option("--name", help="Reconstruction run to write (default: the "
                                                 "variant's name).")] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing run.")] = False,
@@ -66,7 +69,7 @@ def reconstruct(
 
     options = ReconstructionOptions(variant=variant.value, confidence_threshold=threshold,
                                     em=EMOptions(stop=stop_rule.value, max_iterations=max_iterations),
-                                    segment_frames=segment_frames)
+                                    segment_frames=segment_frames, chain_frames=chain_frames)
     err = consoles.stderr()
     with Progress(TextColumn("{task.description}"), BarColumn(bar_width=None), TimeElapsedColumn(), console=err,
                   transient=True) as bar:

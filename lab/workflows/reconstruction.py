@@ -349,7 +349,8 @@ def reconstruct_session(session_path: str | os.PathLike[str], *, detections_run:
                   "name": name, "variant": options.variant, "start": first, "stop": last + 1, "step": int(step),
                   "confidence_threshold": options.confidence_threshold, "stop_rule": options.em.stop,
                   "max_iterations": options.em.max_iterations, "segment_frames": options.segment_frames,
-                  "overlap_frames": options.overlap_frames}
+                  "overlap_frames": options.overlap_frames, "chain_frames": options.chain_frames,
+                  "chain_overlap": options.chain_overlap}
     log.info("reconstructing %d frames (%d to %d, step %d) of %s with the %s variant in %d segment(s)",
              len(inputs.frames), first, last, step, detections_path, options.variant, len(plan))
     began = time.perf_counter()
@@ -383,7 +384,8 @@ def reconstruct_session(session_path: str | os.PathLike[str], *, detections_run:
                     "parameter_tolerance": options.em.parameter_tolerance,
                     "likelihood_tolerance": options.em.likelihood_tolerance,
                     "max_iterations": options.em.max_iterations, "segment_frames": options.segment_frames,
-                    "overlap_frames": options.overlap_frames, "initial_variance": options.initial_variance,
+                    "overlap_frames": options.overlap_frames, "chain_frames": options.chain_frames,
+                    "chain_overlap": options.chain_overlap, "initial_variance": options.initial_variance,
                     "uncertainty": UNCERTAINTY if temporal else NO_UNCERTAINTY, "wall_time_s": wall,
                     "failed_segments": len(failed), "skeleton": skeleton.name,
                     "state_names": space.state_names(), "joint_names": list(skeleton.joint_names),

@@ -167,7 +167,7 @@ def test_the_run_holds_every_array_with_dims_and_units(acm: tuple[Path, str]) ->
 def test_range_step_and_segments(session: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert run(["-q", "reconstruct", str(session), "--start", "10", "--stop", "90", "--step", "2",
                 "--segment-frames", "20", "--max-iterations", "2", "--stop-rule", "likelihood",
-                "--name", "coarse"]) == 0
+                "--chain-frames", "8", "--name", "coarse"]) == 0
     assert "40 frames (10 to 88, step 2)" in capsys.readouterr().out
     with Session.open(session) as s:
         stored = read_reconstruction(s, "coarse")
@@ -179,6 +179,7 @@ def test_range_step_and_segments(session: Path, capsys: pytest.CaptureFixture[st
     assert np.isfinite(stored.joints).all()
     assert (attrs["step"], attrs["start_frame"], attrs["stop_frame"], attrs["stop_rule"]) == (2, 10, 89,
                                                                                             "likelihood")
+    assert attrs["chain_frames"] == 8
 
 
 @pytest.mark.parametrize("variant", ["temporal", "joint-angle", "naive", "surface"])
