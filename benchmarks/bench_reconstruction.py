@@ -288,6 +288,7 @@ def _real_one(session: Path, run: str, start: int, stop: int, step: int, variant
               em=None) -> dict:
     from detect.session_io import read_detections
     from lab.session import Session
+    from lab.workflows.alignment import align_detections
     from recon.reconstruct import ReconstructionOptions, reconstruct
     from recon.session_io import read_calibration, read_learned_skeleton
     from recon.skeleton import Skeleton
@@ -297,13 +298,7 @@ def _real_one(session: Path, run: str, start: int, stop: int, step: int, variant
         cameras = read_calibration(s, "acm")
         text, lengths, offsets = read_learned_skeleton(s, "learned")
     skeleton = Skeleton.from_toml(text)
-    order = [det.camera_names.index(c) for c in cameras.names]
-    uv = np.full((len(det.frames), len(cameras), skeleton.n_markers, 2), np.nan)
-    conf = np.zeros(uv.shape[:-1])
-    for j, name in enumerate(det.marker_names):
-        m = skeleton.find_marker(name)
-        uv[:, :, m] = det.uv[:, order, j]
-        conf[:, :, m] = det.confidence[:, order, j]
+    uv, conf, cameras, _ = align_detections(det, cameras, skeleton, run)
     pick = (det.frames >= start) & (det.frames < stop) & ((det.frames - start) % step == 0)
     uv, conf, frames = uv[pick], conf[pick], det.frames[pick]
     used_conf = conf.copy()

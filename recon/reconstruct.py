@@ -263,7 +263,7 @@ class _SegmentProblem:
         self.uv, self.valid = uv, valid
         self.group_lengths, self.marker_offsets = group_lengths, marker_offsets
 
-    def per_frame_fit(self, options: ReconstructionOptions):
+    def per_frame_fit(self):
         confidence = self.valid.astype(float)          # validity already decided by the threshold
         return fit_poses(self.skeleton, self.cameras, np.arange(len(self.uv)), self.uv, confidence,
                          self.group_lengths, self.marker_offsets,
@@ -363,7 +363,7 @@ def _temporal_segment(problem: _SegmentProblem, owned: slice, options: Reconstru
 
 
 def _per_frame_segment(problem: _SegmentProblem, owned: slice, options: ReconstructionOptions) -> dict:
-    track = problem.per_frame_fit(options)
+    track = problem.per_frame_fit()
     # the state of each fitted pose; a component exactly on its limit maps to a large finite value
     z = problem.space.from_pose(torch.tensor(track.root_position), torch.tensor(track.rotations), clamp=1.0 - 1e-12)
     out = _finish(problem, owned, z, None, options)

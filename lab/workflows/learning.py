@@ -16,12 +16,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from detect.observations import MarkerLabels
 from detect.session_io import read_labels
-from lab.errors import InputDataError, RunExistsError
+from lab.errors import RunExistsError
 from lab.session import Session, check_run_name
+from lab.workflows.alignment import align_detections, align_labels
 from lab.workflows.importing import resolve_context
-from recon.camera import CameraSet
 from recon.learn import LearnedSkeleton, LearningOptions, Progress, learn_skeleton
 from recon.session_io import read_calibration, write_learned_skeleton
 from recon.skeleton import Skeleton
@@ -32,27 +31,6 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 DEFAULT_RUN = "learned"
-
-
-def _align(labels: MarkerLabels, cameras: CameraSet, skeleton: Skeleton, source: str) -> np.ndarray:
-    """Labels as (F, C, M, 2) in the calibration's camera order and the skeleton's marker order."""
-    missing = [c for c in cameras.names if c not in labels.camera_names]
-    if missing:
-        raise InputDataError(f"{source}: camera_names: the calibration's cameras {', '.join(missing)} have "
-                             f"no labels; labels have cameras {', '.join(labels.camera_names)}")
-    camera_order = [labels.camera_names.index(c) for c in cameras.names]
-    uv = np.full((len(labels.frames), len(cameras), skeleton.n_markers, 2), np.nan)
-    unknown = []
-    for j, name in enumerate(labels.marker_names):
-        m = skeleton.find_marker(name)
-        if m is None:
-            unknown.append(name)
-            continue
-        uv[:, :, m] = labels.uv[:, camera_order, j]
-    if unknown:
-        raise InputDataError(f"{source}: marker_names: {', '.join(unknown)} are not markers of skeleton "
-                             f"'{skeleton.name}'")
-    return uv
 
 
 def learn_session_skeleton(session_path: str | os.PathLike[str], *, labels_run: str | None = None,
@@ -79,7 +57,7 @@ def learn_session_skeleton(session_path: str | os.PathLike[str], *, labels_run: 
         calibration_path = session.run_path("calibration", calibration_run)
         labels = read_labels(session, labels_path.rsplit("/", 1)[1])
         cameras = read_calibration(session, calibration_path.rsplit("/", 1)[1])
-    uv = _align(labels, cameras, skeleton, f"{path}:{labels_path}")
+    uv = align_labels(labels, cameras, skeleton, f"{path}:{labels_path}")
     animal = context.rig.animal
     log.info("learning the skeleton of a %g g %s from %d labelled frames (%d labels)", animal.weight_g,
              animal.species, len(labels.frames), int(np.isfinite(uv[..., 0]).sum()))
@@ -127,13 +105,7 @@ def fit_session_poses(session_path: str | os.PathLike[str], *, detections_run: s
         text, lengths, offsets = read_learned_skeleton(session, skeleton_path.rsplit("/", 1)[1])
         cameras = read_calibration(session, calibration_path.rsplit("/", 1)[1])
     skeleton = _Skeleton.from_toml(text, source=f"{path}:{skeleton_path}/definition_toml")
-    labels_like = MarkerLabels.create(detections.frames, detections.uv, detections.camera_names,
-                                      detections.marker_names)
-    uv = _align(labels_like, cameras, skeleton, f"{path}:{detections_path}")
-    confidence = np.zeros(uv.shape[:-1])
-    order = [detections.camera_names.index(c) for c in cameras.names]
-    for j, marker in enumerate(detections.marker_names):
-        confidence[:, :, skeleton.find_marker(marker)] = detections.confidence[:, order, j]
+    uv, confidence, cameras, _ = align_detections(detections, cameras, skeleton, f"{path}:{detections_path}")
     track = fit_poses(skeleton, cameras, detections.frames, uv, confidence, lengths, offsets, options=options,
                       progress=progress)
     reprojected = np.swapaxes(project(track.markers, cameras), 1, 2)

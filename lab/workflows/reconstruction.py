@@ -32,9 +32,9 @@ import numpy as np
 
 from lab.errors import InputDataError, MissingDataError, NumericalError, RunExistsError
 from lab.session import Session, check_run_name
+from lab.workflows.alignment import align_detections
 
 if TYPE_CHECKING:  # the stages import torch; the CLI imports this module lazily anyway
-    from detect.observations import MarkerDetections
     from recon.camera import CameraSet
     from recon.reconstruct import ReconstructionOptions, ReconstructionProgress
     from recon.skeleton import Skeleton
@@ -178,46 +178,6 @@ def _frame_positions(frames: np.ndarray, start: int | None, stop: int | None, st
     return positions
 
 
-def _align_detections(detections: MarkerDetections, cameras: CameraSet, skeleton: Skeleton, source: str
-                      ) -> tuple[np.ndarray, np.ndarray, CameraSet, tuple[str, ...]]:
-    """(uv, confidence, cameras used, missing markers) in calibration camera and skeleton marker order."""
-    from recon.camera import CameraSet
-
-    unknown_cameras = [c for c in detections.camera_names if c not in cameras.names]
-    if unknown_cameras:
-        raise InputDataError(f"{source}: camera_names: {', '.join(unknown_cameras)} are not in the calibration "
-                             f"(its cameras: {', '.join(cameras.names)})")
-    used = [c for c in cameras.names if c in detections.camera_names]
-    if len(used) < 2:
-        raise InputDataError(f"{source}: camera_names: reconstruction needs detections from at least two "
-                             f"calibrated cameras; the run has {len(used)} ({', '.join(used) or 'none'})")
-    skipped = [c for c in cameras.names if c not in used]
-    if skipped:
-        log.info("%s: the calibration's cameras %s have no detections and are not used", source, ", ".join(skipped))
-    order = [detections.camera_names.index(c) for c in used]
-    unknown = [name for name in detections.marker_names if skeleton.find_marker(name) is None]
-    if unknown:
-        raise InputDataError(f"{source}: marker_names: {', '.join(unknown)} are not markers of the skeleton "
-                             f"'{skeleton.name}' (its markers: {', '.join(skeleton.marker_names)}); "
-                             "use the skeleton run learned for these detections (--skeleton)")
-    uv = np.full((len(detections.frames), len(used), skeleton.n_markers, 2), np.nan)
-    confidence = np.zeros(uv.shape[:-1])
-    seen = np.zeros(skeleton.n_markers, dtype=bool)
-    for j, name in enumerate(detections.marker_names):
-        m = skeleton.find_marker(name)
-        if seen[m]:
-            raise InputDataError(f"{source}: marker_names: '{name}' and another name are the same marker "
-                                 f"'{skeleton.marker_names[m]}' of skeleton '{skeleton.name}'")
-        seen[m] = True
-        uv[:, :, m] = detections.uv[:, order, j]
-        confidence[:, :, m] = detections.confidence[:, order, j]
-    missing = tuple(skeleton.marker_names[m] for m in np.flatnonzero(~seen))
-    if missing:
-        log.warning("%s: the detections have no %s; these markers are reconstructed from the model alone",
-                    source, ", ".join(missing))
-    return uv, confidence, CameraSet.create([cameras[c] for c in used]), missing
-
-
 def _read_inputs(session: Session, path: Path, detections_path: str, skeleton_path: str, calibration_path: str,
                  start: int | None, stop: int | None, step: int, threshold: float) -> _Inputs:
     from detect.session_io import read_detections
@@ -243,7 +203,7 @@ def _read_inputs(session: Session, path: Path, detections_path: str, skeleton_pa
                                  "non-finite ones")
     source = f"{path}:{detections_path}"
     positions = _frame_positions(detections.frames, start, stop, step, source)
-    uv, confidence, used, missing = _align_detections(detections, cameras, skeleton, source)
+    uv, confidence, used, missing = align_detections(detections, cameras, skeleton, source)
     uv, confidence = uv[positions], confidence[positions]
     frames = detections.frames[positions]
     valid = np.isfinite(uv).all(-1) & (confidence > threshold)
