@@ -137,6 +137,17 @@ def transition_covariance_update(smoothed: SmootherResult, real: torch.Tensor | 
     return symmetrise(total / weight.sum())
 
 
+def _mean_squared_residuals(measure: MeasurementFunction, points: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """(F, P, n) points and (F, d) observations -> (F, d) mean over the points of (y - h)**2; a
+    measure with a fused ``mean_squared_residuals`` (the compiled one) never stores h."""
+    fused = getattr(measure, "mean_squared_residuals", None)
+    if fused is not None:
+        return fused(points, y)
+    k, p2, n = points.shape
+    predicted = measure(points.reshape(k * p2, n)).reshape(k, p2, -1)
+    return ((y[:, None, :] - predicted) ** 2).mean(1)
+
+
 def observation_variance_update(measure: MeasurementFunction, smoothed: SmootherResult, observations: torch.Tensor,
                                 observed: torch.Tensor, previous: torch.Tensor, chunk_frames: int = 200
                                 ) -> torch.Tensor:
@@ -158,9 +169,7 @@ def observation_variance_update(measure: MeasurementFunction, smoothed: Smoother
         rows = frames[start:start + chunk_frames]
         factor, _ = robust_cholesky(symmetrise(covariances[rows]), "M-step (R)")
         points = cubature_points(means[rows], factor)                      # (k, 2n, n)
-        k, p2, _ = points.shape
-        predicted = measure(points.reshape(k * p2, n)).reshape(k, p2, d)
-        expected = ((y[rows, None, :] - predicted) ** 2).mean(1)             # (k, d); NaN if a point is
+        expected = _mean_squared_residuals(measure, points, y[rows])       # (k, d); NaN if a point is
         usable = mask[rows] & torch.isfinite(expected)                       # behind a camera
         total += torch.where(usable, expected, 0.0).sum(0)
         counts += usable.sum(0)

@@ -10,11 +10,13 @@ vector of one frame is the flattened (camera, marker, xy) array, ``d = 2 C M`` e
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import torch
 
 from recon.camera import CameraSet, CameraTensors, project_torch
+from recon.compiled_measurement import CompiledMeasurement, MeasurementTables, compiled_measurement
 from recon.kinematics import KinematicTree, PoseGeometry
 from recon.latent import PoseSpace
 
@@ -133,7 +135,20 @@ class MarkerObservationModel:
         native, _ = self._native_positions(entries)
         return entries[torch.argsort(native)]
 
-    def selected(self, entries: torch.Tensor):
+    @cached_property
+    def compiled_tables(self) -> MeasurementTables:
+        """The tables of :mod:`recon.compiled_measurement` for this animal and rig."""
+        c = self.cameras
+        return MeasurementTables.create(self.space, self._bone_lengths.numpy(), self.marker_offsets, c.rotation,
+                                        c.translation_mm, c.focal_px, c.principal_point_px, c.distortion,
+                                        np.array([cam.image_size for cam in c], dtype=float))
+
+    def compiled(self) -> CompiledMeasurement | None:
+        """The compiled ``h`` over every entry, in the native (marker, camera, xy) layout (also
+        the joint and rotation spreads of sigma points), or None without numba."""
+        return compiled_measurement(self.compiled_tables, None)
+
+    def selected(self, entries: torch.Tensor, *, compiled: bool = True):
         """``h`` restricted to some observation entries, in the order given.
 
         Parameters
@@ -141,6 +156,10 @@ class MarkerObservationModel:
         entries
             (k,) indices into the flattened (camera, marker, xy) observation vector (see
             :meth:`in_native_order` for the cheapest order).
+        compiled
+            Use the numba kernel of :mod:`recon.compiled_measurement` when numba is present
+            (no gradients; several times faster on the filter's 2n sigma points); else, or
+            when False, the differentiable torch path.
 
         Returns
         -------
@@ -149,6 +168,10 @@ class MarkerObservationModel:
         """
         native, scale = self._native_positions(entries)
         identity = len(native) == self.n_observations and bool((native == torch.arange(len(native))).all())
+        if compiled:
+            fast = compiled_measurement(self.compiled_tables, None if identity else native.numpy())
+            if fast is not None:
+                return fast
 
         def measure(z: torch.Tensor) -> torch.Tensor:
             _, markers = self.geometry(z)

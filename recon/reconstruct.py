@@ -228,11 +228,15 @@ def _sigma_point_statistics(model: MarkerObservationModel, mean: torch.Tensor, c
     k = mean.shape[0]
     joint_std = np.empty((k, model.space.skeleton.n_joints, 3))
     rotation_std = np.empty((k, model.space.skeleton.n_bones, 3))
+    compiled = model.compiled()
     with torch.no_grad():
         for a in range(0, k, chunk):
             b = min(k, a + chunk)
             factor, _ = robust_cholesky(symmetrise(covariance[a:b]), "posterior sigma points")
             points = cubature_points(mean[a:b], factor)                 # (c, 2n, n)
+            if compiled is not None:
+                joint_std[a:b], rotation_std[a:b] = compiled.joint_and_rotation_spread(points)
+                continue
             geometry, _ = model.geometry(points)
             _, rotations = model.space.to_pose(points)
             joint_std[a:b] = geometry.joints.std(dim=1, correction=0).numpy()
