@@ -33,6 +33,8 @@ log = logging.getLogger(__name__)
 
 #: Set to 0 to disable the compiled path (the torch path is then used everywhere).
 ENVIRONMENT_SWITCH = "KINELAB_COMPILED_MEASUREMENT"
+#: Calls with fewer poses run in the calling thread (a filter step has 2n = 100).
+PARALLEL_MIN_POSES = 1000
 
 
 @dataclass(frozen=True, eq=False)
@@ -125,11 +127,11 @@ def _kernels():
     if "NUMBA_THREADING_LAYER" not in os.environ:
         # numba's own thread pool: no second OpenMP runtime beside torch's
         numba.config.THREADING_LAYER = "workqueue"
-    from recon import measurement_kernels
+    from recon import compiled_kernels
 
     log.debug("compiled measurement: numba %s, %d threads (kernels compile on first use, then are cached "
-              "next to recon/measurement_kernels.py)", numba.__version__, numba.get_num_threads())
-    return measurement_kernels
+              "next to recon/compiled_kernels.py)", numba.__version__, numba.get_num_threads())
+    return compiled_kernels
 
 
 class CompiledMeasurement:
@@ -138,7 +140,7 @@ class CompiledMeasurement:
     Parameters
     ----------
     kernels
-        The :mod:`recon.measurement_kernels` module.
+        The :mod:`recon.compiled_kernels` module.
     tables
         The animal and the rig.
     entries
@@ -166,7 +168,10 @@ class CompiledMeasurement:
         """(..., n) states -> (..., k) normalised positions (NaN behind a camera)."""
         states = self._states(z).reshape(-1, z.shape[-1])
         out = np.empty((states.shape[0], len(self._entries)))
-        self._kernels.measure_poses(states, self._entries, out, self._blocks(states.shape[0]), *self._arguments)
+        if states.shape[0] < PARALLEL_MIN_POSES:
+            self._kernels.measure_poses_serial(states, self._entries, out, *self._arguments)
+        else:
+            self._kernels.measure_poses(states, self._entries, out, self._blocks(states.shape[0]), *self._arguments)
         return torch.from_numpy(out).reshape(z.shape[:-1] + (len(self._entries),))
 
     def mean_squared_residuals(self, points: torch.Tensor, observations: torch.Tensor) -> torch.Tensor:
@@ -194,6 +199,44 @@ class CompiledMeasurement:
                                              *self._arguments)
         return torch.from_numpy(out)
 
+
+    def cubature_filter(self, observations: torch.Tensor, weights: torch.Tensor, initial_mean: torch.Tensor,
+                        initial_covariance: torch.Tensor, transition_covariance: torch.Tensor,
+                        observation_variance: torch.Tensor, jitter_start: float, jitter_max: float
+                        ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, np.ndarray]:
+        """The whole cubature filter in compiled code (see :func:`recon.unscented.unscented_filter`).
+
+        Parameters
+        ----------
+        observations, weights
+            (K, T, d) y (finite) and 1.0 where observed, else 0.0; d = this measurement's entries.
+        initial_mean, initial_covariance, transition_covariance, observation_variance
+            (K, n), (K, n, n), (n, n), (d,).
+        jitter_start, jitter_max
+            The relative Cholesky jitter range.
+
+        Returns
+        -------
+        means, covariances, log_likelihood, status
+            (K, T + 1, n), (K, T + 1, n, n), (K, T) and the (K, 3) per-chain status: largest
+            jitter, dropped entries, first failed step (0: none).
+        """
+        array = lambda x: np.ascontiguousarray(x.detach().numpy(), dtype=np.float64)  # noqa: E731
+        y, w = array(observations), array(weights)
+        K, T, d = y.shape
+        if d != len(self._entries) or w.shape != y.shape:
+            raise ValueError(f"expected (K, T, {len(self._entries)}) observations and weights; got {y.shape} "
+                             f"and {w.shape}")
+        n = initial_mean.shape[-1]
+        means = np.empty((K, T + 1, n))
+        covariances = np.empty((K, T + 1, n, n))
+        log_likelihood = np.zeros((K, T))
+        status = np.zeros((K, 3))
+        self._kernels.cubature_filter(y, w, array(initial_mean), array(initial_covariance),
+                                      array(transition_covariance), array(observation_variance), self._entries,
+                                      means, covariances, log_likelihood, status, jitter_start, jitter_max,
+                                      *self._arguments)
+        return torch.from_numpy(means), torch.from_numpy(covariances), torch.from_numpy(log_likelihood), status
 
     def joint_and_rotation_spread(self, points: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
         """Per frame, the standard deviations over its points (population, ``1/P``) of the joint
@@ -235,3 +278,37 @@ def compiled_measurement(tables: MeasurementTables, entries: np.ndarray | None) 
         return None
     width = tables.marker_joint.shape[0] * tables.rotation.shape[0] * 2
     return CompiledMeasurement(kernels, tables, np.arange(width) if entries is None else entries)
+
+
+def compiled_rts_smoother(means: torch.Tensor, covariances: torch.Tensor, transition_covariance: torch.Tensor,
+                          jitter_start: float, jitter_max: float
+                          ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, np.ndarray] | None:
+    """The random walk's RTS smoother in compiled code, or None without numba.
+
+    Parameters
+    ----------
+    means, covariances
+        (K, T + 1, n) and (K, T + 1, n, n) filtered.
+    transition_covariance
+        (n, n) Q.
+    jitter_start, jitter_max
+        The relative Cholesky jitter range.
+
+    Returns
+    -------
+    smoothed means, smoothed covariances, cross covariances, status
+        Shaped like the inputs, (K, T, n, n) ``Cov(z_t, z_t-1)``, and the (K, 2) per-chain status
+        (largest jitter, first failed step or 0).
+    """
+    kernels = _kernels()
+    if kernels is None:
+        return None
+    array = lambda x: np.ascontiguousarray(x.detach().numpy(), dtype=np.float64)  # noqa: E731
+    m, p = array(means), array(covariances)
+    K, steps, n = m.shape
+    smoothed_means, smoothed_covariances = np.empty_like(m), np.empty_like(p)
+    cross = np.empty((K, steps - 1, n, n))
+    status = np.zeros((K, 2))
+    kernels.rts_smoother(m, p, array(transition_covariance), smoothed_means, smoothed_covariances, cross, status,
+                         jitter_start, jitter_max)
+    return torch.from_numpy(smoothed_means), torch.from_numpy(smoothed_covariances), torch.from_numpy(cross), status

@@ -41,6 +41,7 @@ from dataclasses import dataclass
 import torch
 
 from lab.errors import NumericalError
+from recon.compiled_measurement import compiled_rts_smoother
 
 log = logging.getLogger(__name__)
 
@@ -190,30 +191,40 @@ def symmetrise(a: torch.Tensor) -> torch.Tensor:
 def robust_cholesky(a: torch.Tensor, what: str) -> tuple[torch.Tensor, float]:
     """Lower Cholesky factor of the symmetric matrix (or batch) ``a``, adding jitter if needed.
 
-    The jitter starts at :data:`JITTER_START` times the mean diagonal and grows tenfold up to
-    :data:`JITTER_MAX`; it is logged. Raises :class:`~lab.errors.NumericalError` beyond that.
+    Each matrix that fails gets a jitter of :data:`JITTER_START` times its mean diagonal,
+    growing tenfold up to :data:`JITTER_MAX` (the others are left as they are); it is logged.
+    Raises :class:`~lab.errors.NumericalError` beyond that.
 
     Returns
     -------
     factor, relative_jitter
-        (..., n, n) and the relative jitter used (0.0 when none was needed).
+        (..., n, n) and the largest relative jitter used (0.0 when none was needed).
     """
     factor, info = torch.linalg.cholesky_ex(a)
-    if not bool((info != 0).any()):
+    failed = info != 0
+    if not bool(failed.any()):
         return factor, 0.0
     if not bool(torch.isfinite(a).all()):
         raise NumericalError(f"{what}: the covariance has non-finite entries")
-    scale = torch.diagonal(a, dim1=-2, dim2=-1).mean(-1).abs().clamp_min(1e-300)[..., None, None]
+    batch = a.reshape(-1, *a.shape[-2:])
+    factors, pending = factor.reshape(batch.shape).clone(), failed.reshape(-1).nonzero()[:, 0]
     eye = torch.eye(a.shape[-1], dtype=a.dtype, device=a.device)
-    jitter = JITTER_START
-    while jitter <= JITTER_MAX:
-        factor, info = torch.linalg.cholesky_ex(a + jitter * scale * eye)
-        if not bool((info != 0).any()):
-            log.debug("%s: Cholesky needed a relative jitter of %.1e", what, jitter)
-            return factor, jitter
+    jitter, used = JITTER_START, 0.0
+    while len(pending) and jitter <= JITTER_MAX:
+        chosen = batch[pending]
+        scale = torch.diagonal(chosen, dim1=-2, dim2=-1).mean(-1).abs().clamp_min(1e-300)[:, None, None]
+        retried, info = torch.linalg.cholesky_ex(chosen + jitter * scale * eye)
+        ok = info == 0
+        factors[pending[ok]] = retried[ok]
+        if bool(ok.any()):
+            used = jitter
+        pending = pending[~ok]
         jitter *= 10.0
-    raise NumericalError(f"{what}: the covariance is not positive definite even with a relative jitter "
-                         f"of {JITTER_MAX:g}; the noise parameters have degenerated")
+    if len(pending):
+        raise NumericalError(f"{what}: the covariance is not positive definite even with a relative jitter "
+                             f"of {JITTER_MAX:g}; the noise parameters have degenerated")
+    log.debug("%s: Cholesky needed a relative jitter of up to %.1e", what, used)
+    return factors.reshape(a.shape), used
 
 
 def cubature_points(mean: torch.Tensor, factor: torch.Tensor) -> torch.Tensor:
@@ -270,9 +281,38 @@ def unscented_filter(measure: MeasurementFunction, observations: torch.Tensor, o
     if mask_all.shape != (K, T, d) or parameters.n_observations != d or mu0.shape[0] != K:
         raise ValueError(f"observations {tuple(y_all.shape)}, mask {tuple(mask_all.shape)}, mu0 "
                          f"{tuple(parameters.initial_mean.shape)} and R ({parameters.n_observations},) disagree")
-    n = parameters.n_state
     weight = torch.where(mask_all, 1.0, 0.0).to(torch.float64)
     y_all = torch.where(mask_all, y_all, 0.0)
+    compiled = getattr(measure, "cubature_filter", None)
+    if compiled is not None:                       # the same filter, compiled (recon.compiled_measurement)
+        means, covariances, log_likelihood, status = compiled(
+            y_all, weight, mu0, v0, parameters.transition_covariance, parameters.observation_variance,
+            JITTER_START, JITTER_MAX)
+        failed = status[:, 2][status[:, 2] > 0]
+        if len(failed):
+            raise NumericalError(f"filter step {int(failed.min())}: the covariance is not positive definite even "
+                                 f"with a relative jitter of {JITTER_MAX:g}; the noise parameters have degenerated")
+        max_jitter, dropped_entries = float(status[:, 0].max()), int(status[:, 1].sum())
+        if max_jitter:
+            log.debug("filter: Cholesky needed a relative jitter of up to %.1e", max_jitter)
+    else:
+        means, covariances, log_likelihood, max_jitter, dropped_entries = _filter_steps(
+            measure, y_all, mask_all, weight, mu0, v0, parameters)
+    if dropped_entries:
+        log.warning("filter: %d observed entries were dropped because a sigma point projected behind a "
+                    "camera", dropped_entries)
+    if single:
+        means, covariances, log_likelihood = means[0], covariances[0], log_likelihood[0]
+    return FilterResult(means, covariances, log_likelihood, max_jitter, dropped_entries)
+
+
+def _filter_steps(measure: MeasurementFunction, y_all: torch.Tensor, mask_all: torch.Tensor, weight: torch.Tensor,
+                  mu0: torch.Tensor, v0: torch.Tensor, parameters: NoiseParameters
+                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, float, int]:
+    """The filter's time loop in torch, for any ``measure``: (K, T, d) inputs -> means, covariances,
+    log-likelihoods, the largest jitter and the dropped entries."""
+    K, T, d = y_all.shape
+    n = parameters.n_state
     inv_sqrt_r = parameters.observation_variance.rsqrt()
     log_r = parameters.observation_variance.log()
     q = parameters.transition_covariance
@@ -321,12 +361,7 @@ def unscented_filter(measure: MeasurementFunction, observations: torch.Tensor, o
         log_det = 2.0 * torch.log(torch.diagonal(info_factor, dim1=-2, dim2=-1)).sum(-1) + step_weight @ log_r
         quadratic = (rs * rs).sum(-1) - (b * u)[..., 0].sum(-1)
         log_likelihood[:, t] = -0.5 * (step_weight.sum(-1) * _LOG_2PI + log_det + quadratic)
-    if dropped_entries:
-        log.warning("filter: %d observed entries were dropped because a sigma point projected behind a "
-                    "camera", dropped_entries)
-    if single:
-        means, covariances, log_likelihood = means[0], covariances[0], log_likelihood[0]
-    return FilterResult(means, covariances, log_likelihood, max_jitter, dropped_entries)
+    return means, covariances, log_likelihood, max_jitter, dropped_entries
 
 
 # ----------------------------------------------------------------------------------------- smoother
@@ -334,7 +369,8 @@ def rts_smoother(filtered: FilterResult, transition_covariance: torch.Tensor) ->
     """The exact RTS smoother of the random walk, down to the prior state 0.
 
     With identity dynamics the predicted mean of step t + 1 is ``m_t`` and its covariance
-    ``P_t + Q``; the gain ``G_t = P_t (P_t + Q)^-1`` is computed for all steps at once.
+    ``P_t + Q``; the gain is ``G_t = P_t (P_t + Q)^-1``. Runs in compiled code when numba is
+    present (:func:`recon.compiled_measurement.compiled_rts_smoother`), else in torch.
 
     Parameters
     ----------
@@ -347,6 +383,26 @@ def rts_smoother(filtered: FilterResult, transition_covariance: torch.Tensor) ->
     -------
     SmootherResult
     """
+    m, p = filtered.mean, filtered.covariance
+    single = m.ndim == 2
+    compiled = compiled_rts_smoother(m[None] if single else m, p[None] if single else p, transition_covariance,
+                                     JITTER_START, JITTER_MAX)
+    if compiled is None:
+        return _rts_smoother_torch(filtered, transition_covariance)
+    smoothed_mean, smoothed_cov, cross, status = compiled
+    failed = status[:, 1][status[:, 1] > 0]
+    if len(failed):
+        raise NumericalError(f"smoother gains: the covariance is not positive definite even with a relative "
+                             f"jitter of {JITTER_MAX:g}; the noise parameters have degenerated")
+    if status[:, 0].max() > 0:
+        log.debug("smoother gains: Cholesky needed a relative jitter of up to %.1e", status[:, 0].max())
+    if single:
+        smoothed_mean, smoothed_cov, cross = smoothed_mean[0], smoothed_cov[0], cross[0]
+    return SmootherResult(smoothed_mean, smoothed_cov, cross, filtered)
+
+
+def _rts_smoother_torch(filtered: FilterResult, transition_covariance: torch.Tensor) -> SmootherResult:
+    """:func:`rts_smoother` in torch (without numba), the gains of all steps at once."""
     m, p = filtered.mean, filtered.covariance
     T = m.shape[-2] - 1
     predicted = symmetrise(p[..., :-1, :, :] + transition_covariance)   # ([K,] T, n, n): for steps 1..T

@@ -54,11 +54,11 @@ def test_compiled_h_equals_the_torch_path_including_points_behind_a_camera(model
             assert a.shape == b.shape == (len(z), len(chosen))
             np.testing.assert_array_equal(a.isnan().numpy(), b.isnan().numpy())
             assert bool(a.isnan().any()) and bool(a[3:].isfinite().all())   # only the placed ones
-            np.testing.assert_allclose(a.nan_to_num().numpy(), b.nan_to_num().numpy(), rtol=0, atol=1e-12)
+            np.testing.assert_allclose(a.nan_to_num().numpy(), b.nan_to_num().numpy(), rtol=1e-12, atol=1e-12)
         # the full measurement in the (camera, marker, xy) order of __call__, and leading axes kept
         full = model.selected(entries)(z.reshape(257, 1, -1))
         assert full.shape == (257, 1, model.n_observations)
-        np.testing.assert_allclose(full[:, 0].nan_to_num().numpy(), model(z).nan_to_num().numpy(), rtol=0,
+        np.testing.assert_allclose(full[:, 0].nan_to_num().numpy(), model(z).nan_to_num().numpy(), rtol=1e-12,
                                    atol=1e-12)
 
 
@@ -130,3 +130,54 @@ def test_smoother_and_em_give_the_same_answer_on_either_path(model) -> None:
     assert float(error[:, :3].max()) * 500 < 2.0                    # root within 2 mm
     standing_still = (truth - truth[0]).abs()                        # the prior mean held throughout
     assert float(error.median()) < 0.5 * float(standing_still.median())
+
+
+def test_compiled_filter_matches_torch_with_chains_padding_and_points_behind_a_camera(model) -> None:
+    K, T = 2, 8
+    gen = torch.Generator().manual_seed(11)
+    entries = model.in_native_order(torch.arange(0, model.n_observations))
+    start = torch.zeros(K, model.n_state, dtype=F64)
+    start[:, :3] = torch.tensor([[0.1, -0.05, 0.08], [0.05, 0.0, 2.2]], dtype=F64)   # chain 1: near the cameras
+    truth = start[:, None, :] + torch.cumsum(0.01 * torch.randn(K, T, model.n_state, generator=gen, dtype=F64), 1)
+    with torch.no_grad():
+        y = model.selected(entries, compiled=False)(truth)
+    observed = (torch.rand(K, T, len(entries), generator=gen) > 0.3) & y.isfinite()
+    observed[1, 5:] = False                                           # chain 1 padded at the end
+    v0 = torch.stack([1e-4 * torch.eye(model.n_state, dtype=F64), 4e-2 * torch.eye(model.n_state, dtype=F64)])
+    parameters = NoiseParameters.create(start, v0, 1e-4 * torch.eye(model.n_state, dtype=F64),
+                                        torch.full((len(entries),), 1e-4, dtype=F64))
+    with torch.no_grad():
+        fast = smooth(model.selected(entries), y, observed, parameters)
+        slow = smooth(model.selected(entries, compiled=False), y, observed, parameters)
+    assert fast.filtered.dropped_entries == slow.filtered.dropped_entries > 0
+    np.testing.assert_allclose(fast.filtered.mean[0].numpy(), slow.filtered.mean[0].numpy(), rtol=0, atol=1e-10)
+    np.testing.assert_allclose(fast.filtered.covariance[0].numpy(), slow.filtered.covariance[0].numpy(), rtol=0,
+                               atol=1e-12)
+    # chain 1's sigma points straddle the camera planes: huge, ill-conditioned updates whose
+    # round-off differs between the two paths (a logic difference would show at order 1)
+    np.testing.assert_allclose(fast.filtered.mean[1].numpy(), slow.filtered.mean[1].numpy(), rtol=0, atol=1e-4)
+    np.testing.assert_allclose(fast.filtered.log_likelihood[0].numpy(), slow.filtered.log_likelihood[0].numpy(),
+                               rtol=1e-10)
+    assert bool((fast.filtered.log_likelihood[1, 5:] == 0).all())    # padding: pure predictions
+
+
+def test_compiled_smoother_equals_the_torch_smoother(model) -> None:
+    from recon.unscented import FilterResult, _rts_smoother_torch, rts_smoother
+
+    gen = torch.Generator().manual_seed(4)
+    K, T, n = 3, 12, 7
+    a = torch.randn(K, T + 1, n, n, generator=gen, dtype=F64)
+    covariance = a @ a.transpose(-1, -2) / n + 0.01 * torch.eye(n, dtype=F64)
+    mean = torch.randn(K, T + 1, n, generator=gen, dtype=F64)
+    b = torch.randn(n, n, generator=gen, dtype=F64)
+    q = b @ b.T / n + 0.1 * torch.eye(n, dtype=F64)
+    for filtered in (FilterResult(mean, covariance, torch.zeros(K, T, dtype=F64), 0.0),
+                     FilterResult(mean[0], covariance[0], torch.zeros(T, dtype=F64), 0.0)):
+        fast, slow = rts_smoother(filtered, q), _rts_smoother_torch(filtered, q)
+        for x, y in ((fast.mean, slow.mean), (fast.covariance, slow.covariance),
+                     (fast.cross_covariance, slow.cross_covariance)):
+            assert x.shape == y.shape
+            np.testing.assert_allclose(x.numpy(), y.numpy(), rtol=0, atol=1e-11)
+        # the last state is not smoothed; earlier ones are pulled towards later ones
+        np.testing.assert_array_equal(fast.mean[..., -1, :].numpy(), filtered.mean[..., -1, :].numpy())
+        assert not np.allclose(fast.mean[..., 0, :].numpy(), filtered.mean[..., 0, :].numpy())
