@@ -93,8 +93,8 @@ class MeasurementTables:
         """Collect the tables of one animal and rig (shapes as in the attributes; ``image_size``
         (C, 2) px)."""
         skeleton = space.skeleton
-        f64 = lambda a: np.ascontiguousarray(a, dtype=np.float64)  # noqa: E731
-        i64 = lambda a: np.ascontiguousarray(a, dtype=np.int64)    # noqa: E731
+        f64 = lambda a: np.ascontiguousarray(a, dtype=np.float64)
+        i64 = lambda a: np.ascontiguousarray(a, dtype=np.int64)
         return cls(
             free_flat_index=i64(space.free_flat_index), bounded=np.ascontiguousarray(space.bounded, dtype=np.bool_),
             centre=f64(space.centre), half_range=f64(np.where(space.bounded, space.half_range, 1.0)),
@@ -221,7 +221,7 @@ class CompiledMeasurement:
             (K, T + 1, n), (K, T + 1, n, n), (K, T) and the (K, 3) per-chain status: largest
             jitter, dropped entries, first failed step (0: none).
         """
-        array = lambda x: np.ascontiguousarray(x.detach().numpy(), dtype=np.float64)  # noqa: E731
+        array = lambda x: np.ascontiguousarray(x.detach().numpy(), dtype=np.float64)
         y, w = array(observations), array(weights)
         K, T, d = y.shape
         if d != len(self._entries) or w.shape != y.shape:
@@ -303,7 +303,7 @@ def compiled_rts_smoother(means: torch.Tensor, covariances: torch.Tensor, transi
     kernels = _kernels()
     if kernels is None:
         return None
-    array = lambda x: np.ascontiguousarray(x.detach().numpy(), dtype=np.float64)  # noqa: E731
+    array = lambda x: np.ascontiguousarray(x.detach().numpy(), dtype=np.float64)
     m, p = array(means), array(covariances)
     K, steps, n = m.shape
     smoothed_means, smoothed_covariances = np.empty_like(m), np.empty_like(p)

@@ -9,13 +9,13 @@ import torch
 
 pytest.importorskip("numba", reason="numba is not installed: the compiled measurement is not used")
 
-import recon.compiled_measurement as compiled_module  # noqa: E402
-from recon.camera import CameraSet, look_at  # noqa: E402
-from recon.em import EMOptions, expectation_maximisation, observation_variance_update  # noqa: E402
-from recon.latent import PoseSpace  # noqa: E402
-from recon.measurement import MarkerObservationModel  # noqa: E402
-from recon.skeleton import load_skeleton  # noqa: E402
-from recon.unscented import NoiseParameters, cubature_points, smooth  # noqa: E402
+import recon.compiled_measurement as compiled_module
+from recon.camera import CameraSet, look_at
+from recon.em import EMOptions, expectation_maximisation, observation_variance_update
+from recon.latent import PoseSpace
+from recon.measurement import MarkerObservationModel
+from recon.skeleton import load_skeleton
+from recon.unscented import NoiseParameters, smooth
 
 F64 = torch.float64
 
