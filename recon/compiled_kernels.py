@@ -1,11 +1,14 @@
-"""numba kernels of the compiled measurement function (see :mod:`recon.compiled_measurement`).
+"""numba kernels of the compiled smoother (wrapped by :mod:`recon.compiled_measurement`).
 
-Importing this module needs numba (it is imported lazily, only when numba is present); the
-functions compile on first use and are cached on disk next to this file. The table
-arguments ``*tables`` are :meth:`recon.compiled_measurement.MeasurementTables.arguments`.
+The measurement function h per pose, its batched drivers, the R M-step statistic, the
+sigma-point spreads, the cubature filter and the RTS smoother. Importing this module needs
+numba (it is imported lazily, only when numba is present); the functions compile on first use
+and are cached on disk next to this file. The table arguments are
+:meth:`recon.compiled_measurement.MeasurementTables.arguments`.
 
-Parallelism: the drivers split their poses (or frames) into ``blocks`` blocks (one per
-numba thread), each with its own work arrays.
+Parallelism: the batched drivers split their poses (or frames) into ``blocks`` blocks (one per
+numba thread), each with its own work arrays; the filter and the smoother run in the calling
+thread (their steps are sequential and small).
 """
 
 from __future__ import annotations

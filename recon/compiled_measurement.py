@@ -1,19 +1,21 @@
-"""The smoother's measurement function ``h`` compiled with numba, for inference only.
+"""The smoother's inner loops compiled with numba (:mod:`recon.compiled_kernels`), for inference.
 
-The same map as :class:`recon.measurement.MarkerObservationModel` (latent state -> erf-mapped
-pose -> forward kinematics -> markers -> camera projection -> normalised image positions),
-written as one loop per pose so that a call does all of a pose's work in registers and the
-CPU cache, without the hundreds of tensor operations (and their per-call overhead) of the
-batched torch path. The unscented filter calls ``h`` on ``2n = 100`` sigma points per frame,
-sequentially over frames, where the torch path costs about 1.6 ms per call, mostly
-overhead; the EM M-step calls it on the posterior sigma points of every frame.
+The measurement function ``h`` is the same map as :class:`recon.measurement.MarkerObservationModel`
+(latent state -> erf-mapped pose -> forward kinematics -> markers -> camera projection ->
+normalised image positions), written as one loop per pose so that a pose's work stays in
+registers and the CPU cache instead of the hundreds of small tensor operations (and their
+per-call overhead) of the batched torch path: the unscented filter calls ``h`` on ``2n = 100``
+sigma points per frame, sequentially over frames, where the torch path costs about 1.6 ms per
+call. On top of ``h`` the module offers the whole cubature filter, the RTS smoother, the R
+M-step fused with ``h`` and the joint spreads of sigma points, each the compiled twin of the
+torch code in :mod:`recon.unscented`, :mod:`recon.em` and :mod:`recon.reconstruct`.
 
-It has no gradients: learning and the per-frame fits keep the differentiable torch path,
-and the tests hold the two to round-off of each other. numba is imported lazily; without it
-(or with ``KINELAB_COMPILED_MEASUREMENT=0``) :func:`compiled_measurement` returns ``None``
-and the caller keeps the torch path.
+There are no gradients: learning and the per-frame fits keep the differentiable torch path,
+and the tests hold the two paths to round-off of each other. numba is imported lazily;
+without it (or with ``KINELAB_COMPILED_MEASUREMENT=0``) the factories here return ``None`` and
+the callers keep the torch path.
 
-Output layout: the projection's native ``(marker, camera, xy)`` order, flattened, in
+Output layout of ``h``: the projection's native ``(marker, camera, xy)`` order, flattened, in
 normalised units ``u / (W/2) - 1``; NaN for a marker behind a camera (depth <= 0).
 """
 
