@@ -1,0 +1,1 @@
+"""ChArUco camera calibration: board geometry and rendering, synthetic views, corner detection."""
