@@ -29,12 +29,15 @@ PAW = "paw"
 STATISTIC = "statistic"  # (count, mean, median, rmse, p95)
 BOUND = "bound"  # (low, high)
 SEGMENT = "segment"  # a block of frames processed together (e.g. one EM fit of a reconstruction)
+VIEW = "view"  # one synchronised frame of a calibration recording (a board pose)
+OBSERVATION = "observation"  # one row of a flat table of detections (e.g. board corners)
 
 #: Every axis name a session may use.
 AXES: frozenset[str] = frozenset(
     {
         FRAME, CAMERA, MARKER, JOINT, BONE, LENGTH_GROUP, STATE, STATE2, ITERATION,
         SAMPLE, TRIGGER, CLOCK_PAIR, RECORD, XY, XYZ, ROW, COL, COEFFICIENT, PAW, STATISTIC, BOUND, SEGMENT,
+        VIEW, OBSERVATION,
     }
 )
 

@@ -37,9 +37,10 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 #: Kinds of derived runs, each a top-level group holding one subgroup per run.
-#: ``ground_truth`` holds the simulator's truth. Analyses are ``"analysis/<name>"``.
+#: ``ground_truth`` holds the simulator's truth; ``board_detection`` the ChArUco corners of
+#: calibration recordings. Analyses are ``"analysis/<name>"``.
 RUN_KINDS: frozenset[str] = frozenset(
-    {"calibration", "labels", "detection", "skeleton", "reconstruction", "ground_truth"}
+    {"calibration", "board_detection", "labels", "detection", "skeleton", "reconstruction", "ground_truth"}
 )
 #: Prefix of the analysis kinds, ``"analysis/<name>"``.
 ANALYSIS_KIND = "analysis"

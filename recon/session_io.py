@@ -25,9 +25,12 @@ Layouts (all lengths mm, angles rad, pixels px):
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from lab.session import Session
+from lab.session_runs import Run
 from recon.camera import Camera, CameraSet
 from recon.learn import LearnedSkeleton, ResidualStatistics
 from recon.motion import BEHAVIOURS, PAWS, SimulatedMotion
@@ -35,9 +38,15 @@ from recon.skeleton import Skeleton
 
 
 def write_calibration(session: Session, name: str, cameras: CameraSet, *, source: str,
-                      rms_px: float = float("nan"), overwrite: bool = False) -> str:
-    """Store a camera calibration as the run ``/calibration/<name>``; returns the run path."""
+                      rms_px: float = float("nan"), overwrite: bool = False,
+                      extra: Callable[[Run], None] | None = None) -> str:
+    """Store a camera calibration as the run ``/calibration/<name>``; returns the run path.
+
+    ``extra``, if given, writes more content into the same run before it is committed (the
+    run appears whole or not at all)."""
     with session.new_run("calibration", name, overwrite=overwrite) as run:
+        if extra is not None:
+            extra(run)
         run.write_array("camera_names", np.array(cameras.names), dims=("camera",), units="1")
         K = np.stack([c.camera_matrix for c in cameras])
         run.write_array("K", K, dims=("camera", "row", "col"), units="px")

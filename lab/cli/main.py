@@ -48,11 +48,12 @@ def _root(
 
 
 def _register_commands() -> None:
-    from lab.cli import demo, imports, info, inspect, learn, reconstruct, rig, simulate
+    from lab.cli import calibrate, demo, imports, info, inspect, learn, reconstruct, rig, simulate
 
     app.command("info", help=info.info.__doc__)(info.info)
     app.add_typer(rig.app, name="rig")
     app.add_typer(imports.app, name="import")
+    app.add_typer(calibrate.app, name="calibrate")
     app.command("inspect", help=inspect.inspect.__doc__)(inspect.inspect)
     app.command("simulate", help=simulate.simulate.__doc__)(simulate.simulate)
     app.command("learn-skeleton", help=learn.learn_skeleton.__doc__)(learn.learn_skeleton)

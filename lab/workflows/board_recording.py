@@ -1,0 +1,71 @@
+"""A simulated calibration recording: the rig's ChArUco board rendered through the simulated
+cameras, one image folder per camera (what `lab calibrate` reads from a real rig's videos).
+
+View 0 is the board lying flat on the arena floor, centred on the arena origin with its x
+axis along the arena's x (use it as ``floor_view``); the other views are the board held at
+random poses in the arena (:func:`recon.calibration.render.random_board_poses`).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Callable
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from lab.rig import Rig
+from lab.workflows.simulation import cameras_from_rig
+
+log = logging.getLogger(__name__)
+
+#: Index of the floor view in a simulated board recording.
+FLOOR_VIEW = 0
+
+
+def floor_pose(width_mm: float, height_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """Board-to-world rotation and translation (mm) of a board lying face up on the floor
+    (z = 0), its centre at the origin, board x along world x (board y along -world y, board z,
+    into the print, along -world z)."""
+    rotation = np.diag([1.0, -1.0, -1.0])
+    return rotation, -rotation @ np.array([width_mm / 2, height_mm / 2, 0.0])
+
+
+def simulate_board_recording(rig: Rig, out_dir: str | os.PathLike[str], *, views: int = 40, seed: int = 0,
+                             blur_sigma_px: float = 0.8, noise_sd: float = 2.0, supersampling: int = 2,
+                             progress: Callable[[int, int], None] | None = None) -> dict[str, Path]:
+    """Render ``views`` synchronised views of the board into ``out_dir/<camera>/NNNN.png``.
+
+    Returns
+    -------
+    dict
+        Camera name -> its image folder.
+    """
+    from recon.calibration.board import CharucoBoard
+    from recon.calibration.render import random_board_poses, render_board_view
+
+    if views < 2:
+        raise ValueError(f"a board recording needs at least 2 views; got {views}")
+    cameras = cameras_from_rig(rig)
+    board = CharucoBoard.from_definition(rig.calibration_board)
+    poses = [floor_pose(*board.size_mm)] + [(p.rotation, p.translation_mm)
+                                            for p in random_board_poses(board, cameras, views - 1, seed=seed)]
+    rng = np.random.default_rng(seed)
+    folders = {}
+    for camera in cameras:
+        folder = Path(out_dir) / camera.name
+        folder.mkdir(parents=True, exist_ok=True)
+        folders[camera.name] = folder
+    total = views * len(cameras)
+    for v, (rotation, translation) in enumerate(poses):
+        for c, camera in enumerate(cameras):
+            image = render_board_view(board, camera, rotation, translation, supersampling=supersampling,
+                                      blur_sigma_px=blur_sigma_px, noise_sd=noise_sd, rng=rng)
+            cv2.imwrite(str(folders[camera.name] / f"{v:04d}.png"), image)
+            if progress is not None:
+                progress(v * len(cameras) + c + 1, total)
+    log.info("rendered %d views of the board (%s) in %d cameras into %s", views, board.describe(), len(cameras),
+             out_dir)
+    return folders
