@@ -20,14 +20,19 @@ def demo(
     seed: Annotated[int, typer.Option("--seed", min=0, help="Random seed.")] = 0,
     reconstruct_frames: Annotated[int, typer.Option("--reconstruct-frames", min=0,
                                                     help="Reconstruct this many first frames (0: skip).")] = 300,
+    calibration_views: Annotated[int, typer.Option("--calibration-views", min=0,
+                                                   help="Board views of the simulated calibration recording "
+                                                        "(0: skip calibration, use the true cameras).")] = 24,
 ) -> None:
     """Run kinelab end to end on the simulated rig and summarise what it produced.
 
     Today: simulate a recording (cameras, triggers, detections, labels, ground truth) into
-    OUT/session.h5, check its parts against each other, learn the animal's skeleton from
-    the labelled frames, compared with the true one, and reconstruct the first frames with the
-    ACM and the learned skeleton, compared with the true joints. Later stages (calibration,
-    detection) join as they are built.
+    OUT/session.h5, check its parts against each other, calibrate the cameras from a simulated
+    ChArUco recording (board images rendered through the simulated cameras) compared with the
+    true cameras, learn the animal's skeleton from the labelled frames with that calibration,
+    compared with the true one, and reconstruct the first frames with the ACM and the learned
+    skeleton, compared with the true joints. Later stages (capture, detection) join as they are
+    built.
     """
     from lab.errors import SessionError
     from lab.rig import load_rig
@@ -48,9 +53,11 @@ def demo(
                                overwrite=True)
     print_simulation(console, summary)
     print_consistency(console, check_simulated_session(session_path))
+    calibration = _calibrate(console, rig_file, session_path, out, calibration_views, seed) \
+        if calibration_views else "truth"
     from lab.workflows.learning import learn_session_skeleton
 
-    run, learned, skeleton = learn_session_skeleton(session_path, labels_run="sim", calibration_run="truth")
+    run, learned, skeleton = learn_session_skeleton(session_path, labels_run="sim", calibration_run=calibration)
     with Session.open(session_path) as session:
         truth = session.read_array("/ground_truth/sim/group_lengths").data
     error = abs(learned.group_lengths - truth)
@@ -60,14 +67,36 @@ def demo(
                   f"reprojection RMSE {o.rmse:.2f} px; bone lengths vs truth: mean error {error.mean():.2f} mm "
                   f"({error[body].mean():.2f} mm without the tail)", markup=False, highlight=False)
     if reconstruct_frames:
-        _reconstruct(console, session_path, run.rsplit("/", 1)[1], min(frames, reconstruct_frames))
+        _reconstruct(console, session_path, run.rsplit("/", 1)[1], min(frames, reconstruct_frames), calibration)
     with Session.open(session_path) as session:
         steps = [record["command"] for record in session.provenance()]
     console.print(f"  provenance {', '.join(steps)}; inspect it with: lab inspect {session_path}",
                   markup=False, highlight=False)
 
 
-def _reconstruct(console, session_path: Path, skeleton_run: str, frames: int) -> None:
+def _calibrate(console, rig, session_path: Path, out: Path, views: int, seed: int) -> str:
+    """Calibrate the cameras from a simulated board recording; returns the calibration run's name."""
+    import numpy as np
+
+    from lab.workflows.board_recording import FLOOR_VIEW, simulate_board_recording
+    from lab.workflows.calibration import calibrate_session
+    from lab.workflows.simulation import cameras_from_rig
+
+    folders = simulate_board_recording(rig, out / "calibration-recording", views=max(views, 2), seed=seed)
+    summary = calibrate_session(session_path, sources=folders, floor_view=FLOOR_VIEW, name="board", overwrite=True,
+                                report_dir=out / "calibration-report")
+    result = summary.result
+    truth = cameras_from_rig(rig)
+    focal = max(abs(c.fx / t.fx - 1) for c, t in zip(result.cameras, truth, strict=True))
+    centre = max(float(np.linalg.norm(c.centre_mm - t.centre_mm)) for c, t in zip(result.cameras, truth, strict=True))
+    console.print(f"  calibrate  {summary.run}: {len(result.cameras)} cameras from {views} simulated board views in "
+                  f"{result.total_wall_s:.1f} s; reprojection median {result.median_px:.3f} px; vs the true cameras: "
+                  f"focal length within {100 * focal:.2f} %, centres within {centre:.1f} mm; the later stages use "
+                  "this calibration", markup=False, highlight=False, soft_wrap=True)
+    return summary.run.rsplit("/", 1)[1]
+
+
+def _reconstruct(console, session_path: Path, skeleton_run: str, frames: int, calibration: str) -> None:
     """The ACM on the first frames with the learned skeleton, against the true joints."""
     import numpy as np
 
@@ -77,7 +106,7 @@ def _reconstruct(console, session_path: Path, skeleton_run: str, frames: int) ->
         console.print("  reconstruct skipped: it needs at least two frames", markup=False, highlight=False)
         return
     outcome = reconstruct_session(session_path, detections_run="sim", skeleton_run=skeleton_run,
-                                  calibration_run="truth", name="acm", overwrite=True, stop=frames)
+                                  calibration_run=calibration, name="acm", overwrite=True, stop=frames)
     error = read_truth_errors(session_path, outcome.run)
     med_px, p95_px = outcome.reprojection_px
     console.print(f"  reconstruct {outcome.run}: first {len(outcome.frames)} frames with the ACM and the learned "
