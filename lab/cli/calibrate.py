@@ -76,9 +76,11 @@ def run(
     detections: Annotated[Optional[str], typer.Option("--detections", show_default=False,
                                                       help="Reuse a stored board-detection run instead.")] = None,
     step: Annotated[int, typer.Option("--step", min=1, help="Use every K-th frame.")] = 1,
-    floor_view: Annotated[Optional[int], typer.Option("--floor-view", min=0, show_default=False,
-                                                      help="View (after --step) with the board flat on the floor: "
-                                                           "its centre becomes the arena origin, z up.")] = None,
+    floor_view: Annotated[Optional[list[int]], typer.Option("--floor-view", min=0, show_default=False,
+                                                            help="View (after --step) with the board flat on the "
+                                                                 "floor: its centre becomes the arena origin, z up; "
+                                                                 "repeat for more floor views (better floor plane)."
+                                                            )] = None,
     report_dir: Annotated[Optional[Path], typer.Option("--report-dir", show_default=False,
                                                        help="Folder for the coverage and residual images "
                                                             "(default: <session>-calibration/).")] = None,
@@ -108,7 +110,7 @@ def run(
             bar.update(task, description=f"detecting the board: {camera}", completed=done, total=total)
 
         summary = calibrate_session(session, sources=sources or None, detection_run=detections, step=step,
-                                    floor_view=floor_view, name=name, overwrite=overwrite, report_dir=report_dir,
+                                    floor_view=floor_view or None, name=name, overwrite=overwrite, report_dir=report_dir,
                                     processes=processes, progress=progress, on_preflight=_print_preflight)
     _print_result(summary)
 

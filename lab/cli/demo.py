@@ -78,12 +78,13 @@ def _calibrate(console, rig, session_path: Path, out: Path, views: int, seed: in
     """Calibrate the cameras from a simulated board recording; returns the calibration run's name."""
     import numpy as np
 
-    from lab.workflows.board_recording import FLOOR_VIEW, simulate_board_recording
+    from lab.workflows.board_recording import FLOOR_VIEWS, simulate_board_recording
     from lab.workflows.calibration import calibrate_session
     from lab.workflows.simulation import cameras_from_rig
 
-    folders = simulate_board_recording(rig, out / "calibration-recording", views=max(views, 2), seed=seed)
-    summary = calibrate_session(session_path, sources=folders, floor_view=FLOOR_VIEW, name="board", overwrite=True,
+    folders = simulate_board_recording(rig, out / "calibration-recording", views=max(views, len(FLOOR_VIEWS) + 2),
+                                       seed=seed)
+    summary = calibrate_session(session_path, sources=folders, floor_view=FLOOR_VIEWS, name="board", overwrite=True,
                                 report_dir=out / "calibration-report")
     result = summary.result
     truth = cameras_from_rig(rig)

@@ -1,9 +1,10 @@
 """A simulated calibration recording: the rig's ChArUco board rendered through the simulated
 cameras, one image folder per camera (what `lab calibrate` reads from a real rig's videos).
 
-View 0 is the board lying flat on the arena floor, centred on the arena origin with its x
-axis along the arena's x (use it as ``floor_view``); the other views are the board held at
-random poses in the arena (:func:`recon.calibration.render.random_board_poses`).
+Views 0-2 are the board lying flat on the arena floor: view 0 centred on the arena origin with
+its x axis along the arena's x, views 1 and 2 shifted on the floor (give all three as floor
+views, view 0 first: the floor plane is then fitted to three boards); the other views are the
+board held at random poses in the arena (:func:`recon.calibration.render.random_board_poses`).
 """
 
 from __future__ import annotations
@@ -21,16 +22,20 @@ from lab.workflows.simulation import cameras_from_rig
 
 log = logging.getLogger(__name__)
 
-#: Index of the floor view in a simulated board recording.
-FLOOR_VIEW = 0
+#: Views of a simulated board recording with the board on the floor (the first at the origin).
+FLOOR_VIEWS = (0, 1, 2)
+#: The floor view whose board centre is the arena origin.
+FLOOR_VIEW = FLOOR_VIEWS[0]
+_FLOOR_SHIFTS_MM = ((0.0, 0.0), (180.0, 120.0), (-180.0, -120.0))
 
 
-def floor_pose(width_mm: float, height_mm: float) -> tuple[np.ndarray, np.ndarray]:
+def floor_pose(width_mm: float, height_mm: float, shift_mm: tuple[float, float] = (0.0, 0.0)
+               ) -> tuple[np.ndarray, np.ndarray]:
     """Board-to-world rotation and translation (mm) of a board lying face up on the floor
-    (z = 0), its centre at the origin, board x along world x (board y along -world y, board z,
-    into the print, along -world z)."""
+    (z = 0), its centre at ``shift_mm`` (x, y) from the origin, board x along world x (board y
+    along -world y, board z, into the print, along -world z)."""
     rotation = np.diag([1.0, -1.0, -1.0])
-    return rotation, -rotation @ np.array([width_mm / 2, height_mm / 2, 0.0])
+    return rotation, -rotation @ np.array([width_mm / 2, height_mm / 2, 0.0]) + np.array([*shift_mm, 0.0])
 
 
 def simulate_board_recording(rig: Rig, out_dir: str | os.PathLike[str], *, views: int = 40, seed: int = 0,
@@ -46,12 +51,13 @@ def simulate_board_recording(rig: Rig, out_dir: str | os.PathLike[str], *, views
     from recon.calibration.board import CharucoBoard
     from recon.calibration.render import random_board_poses, render_board_view
 
-    if views < 2:
-        raise ValueError(f"a board recording needs at least 2 views; got {views}")
+    if views <= len(FLOOR_VIEWS):
+        raise ValueError(f"a board recording needs more than {len(FLOOR_VIEWS)} views; got {views}")
     cameras = cameras_from_rig(rig)
     board = CharucoBoard.from_definition(rig.calibration_board)
-    poses = [floor_pose(*board.size_mm)] + [(p.rotation, p.translation_mm)
-                                            for p in random_board_poses(board, cameras, views - 1, seed=seed)]
+    poses = [floor_pose(*board.size_mm, shift) for shift in _FLOOR_SHIFTS_MM]
+    poses += [(p.rotation, p.translation_mm)
+              for p in random_board_poses(board, cameras, views - len(poses), seed=seed)]
     rng = np.random.default_rng(seed)
     folders = {}
     for camera in cameras:

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import logging
 import os
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -148,7 +148,7 @@ def detect_board(session_path: str | os.PathLike[str], sources: Mapping[str, str
                  progress: CalibrationProgress | None = None) -> tuple[str, BoardObservations]:
     """Detect the rig's ChArUco board in every camera's recording; store ``/board_detection/<name>``."""
     from recon.calibration.board import CharucoBoard
-    from recon.calibration.detection import detect_many
+    from recon.calibration.detection import BoardMismatchError, detect_many
     from recon.calibration.session_io import write_board_detections
 
     path = Path(session_path)
@@ -167,8 +167,15 @@ def detect_board(session_path: str | os.PathLike[str], sources: Mapping[str, str
     for camera in rig.cameras:
         log.info("detecting the board (%s) in %s: %d frames", board.describe(), opened[camera.name].path, count)
         report = None if progress is None else (lambda done, total, c=camera.name: progress(c, done, total))
-        found = detect_many(opened[camera.name].frames(step), board, processes=processes, progress=report,
-                            total=count)
+        # Once a camera has found corners the definition matches the board; a later camera that
+        # never sees it is then the pre-flight's to name, not a board mismatch.
+        confirmed = any(d is not None for found in detections for d in found)
+        try:
+            found = detect_many(opened[camera.name].frames(step), board, processes=processes, progress=report,
+                                total=count, check_definition=not confirmed)
+        except BoardMismatchError as error:
+            raise BoardMismatchError(f"camera {camera.name!r} ('{opened[camera.name].path}'): "
+                                     f"{error.message}") from error
         detections.append([None if d.corner_count == 0 else (d.ids, d.corners_px) for d in found])
     sizes = [(c.width, c.height) for c in rig.cameras]
     observations = BoardObservations.create([c.name for c in rig.cameras], sizes, board.corner_points_mm,
@@ -186,7 +193,8 @@ def detect_board(session_path: str | os.PathLike[str], sources: Mapping[str, str
 
 def calibrate_session(session_path: str | os.PathLike[str], *,
                       sources: Mapping[str, str | os.PathLike[str]] | None = None,
-                      detection_run: str | None = None, step: int = 1, floor_view: int | None = None,
+                      detection_run: str | None = None, step: int = 1,
+                      floor_view: int | Sequence[int] | None = None,
                       name: str = "board", overwrite: bool = False, report_dir: str | os.PathLike[str] | None = None,
                       processes: int | None = None, options: CalibrationOptions | None = None,
                       progress: CalibrationProgress | None = None,
@@ -204,8 +212,10 @@ def calibrate_session(session_path: str | os.PathLike[str], *,
         Use every ``step``-th frame.
     floor_view
         Index of the view (after ``step``) in which the board lies flat on the arena floor: its
-        centre becomes the arena origin, its x axis the arena x, z points up. Without it the
-        cameras stay in the reference camera's frame (a warning says so).
+        centre becomes the arena origin, its x axis the arena x, z points up; or several such
+        views, the first giving origin and x axis and all of them the floor plane (one board
+        pose tilts by 0.1-0.2 degrees, several average that out). Without it the cameras stay
+        in the reference camera's frame (a warning says so).
     name
         Name of both runs written.
     report_dir
@@ -244,20 +254,22 @@ def calibrate_session(session_path: str | os.PathLike[str], *,
         on_preflight(report)
     report.check()
     result = calibrate(observations, options)
-    if floor_view is not None:
+    floor_views = [] if floor_view is None else [floor_view] if isinstance(floor_view, int) else list(floor_view)
+    if floor_views:
         width_mm, height_mm = CharucoBoard.from_definition(board_definition).size_mm
         result = result.in_arena_frame(arena_frame_for_floor_view(
-            result, floor_view, origin_board_mm=(width_mm / 2, height_mm / 2, 0.0)))
+            result, floor_views[0], origin_board_mm=(width_mm / 2, height_mm / 2, 0.0),
+            more_floor_views=floor_views[1:]))
     else:
         log.warning("no --floor-view: the cameras are in the frame of camera %r, not an arena frame (z up)",
                     result.reference_camera)
     images += _write_residual_images(result, out_dir)
-    parameters = {"detections": detection_path, "floor_view": floor_view, "name": name,
+    parameters = {"detections": detection_path, "floor_views": floor_views, "name": name,
                   "max_rms_px": options.max_rms_px}
     with Session.open(path, "r+") as session:
         with session.step("calibrate", parameters) as logged:
             run = write_calibration_result(session, name, result, board=board_definition,
-                                           detection_run=detection_path, floor_view=floor_view,
+                                           detection_run=detection_path, floor_views=floor_views,
                                            overwrite=overwrite)
             logged.add_output(run)
     return CalibrationSummary(run, detection_path, report, result, tuple(images))

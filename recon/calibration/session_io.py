@@ -16,7 +16,7 @@ Layouts (px, mm, rad; OpenCV's pixel convention):
     stats count, mean, median, rms (px); ``used_corners`` and ``rejected_corners`` (camera,);
     ``residuals`` (observation, xy) px and ``inlier`` (observation,) for the observations of
     the board-detection run (same rows); attrs ``rms_px``, ``mean_px``, ``median_px``,
-    ``frame`` ("arena" or "reference"), ``reference_camera``, ``floor_view``, ``board``,
+    ``frame`` ("arena" or "reference"), ``reference_camera``, ``floor_views`` (first: the origin), ``board``,
     ``board_detection_run``, and the solver's ``status``, ``message``, ``nfev``, ``rounds``,
     ``bundle_wall_s``, ``total_wall_s``.
 """
@@ -88,16 +88,16 @@ def _stats_rows(stats: ReprojectionStats) -> np.ndarray:
 
 
 def write_calibration_result(session: Session, name: str, result: CalibrationResult, *,
-                             board: CalibrationBoard, detection_run: str, floor_view: int | None,
+                             board: CalibrationBoard, detection_run: str, floor_views: list[int],
                              overwrite: bool = False) -> str:
     """Store a solved calibration as ``/calibration/<name>`` (atomically, see the module)."""
     path = write_calibration(session, name, result.cameras, source="lab calibrate", rms_px=result.rms_px,
-                             overwrite=overwrite, extra=_extra_writer(result, board, detection_run, floor_view))
+                             overwrite=overwrite, extra=_extra_writer(result, board, detection_run, floor_views))
     return path
 
 
 def _extra_writer(result: CalibrationResult, board: CalibrationBoard, detection_run: str,
-                  floor_view: int | None):
+                  floor_views: list[int]):
     def write(run) -> None:
         run.write_array("view_rvec", result.view_rvecs, dims=("view", "xyz"), units="rad")
         run.write_array("view_tvec", result.view_tvecs_mm, dims=("view", "xyz"), units="mm")
@@ -112,7 +112,7 @@ def _extra_writer(result: CalibrationResult, board: CalibrationBoard, detection_
         run.write_array("inlier", result.inlier, dims=("observation",), units="1")
         run.write_attrs("", {"mean_px": float(result.mean_px), "median_px": float(result.median_px),
                              "frame": result.frame, "reference_camera": result.reference_camera,
-                             "floor_view": -1 if floor_view is None else int(floor_view),
+                             "floor_views": [int(v) for v in floor_views],
                              "board": board_json(board), "board_detection_run": detection_run,
                              "status": int(result.status), "message": str(result.message),
                              "nfev": int(result.nfev), "rounds": int(result.rounds),
