@@ -22,7 +22,7 @@ def demo(
                                                     help="Reconstruct this many first frames (0: skip).")] = 300,
     calibration_views: Annotated[int, typer.Option("--calibration-views", min=0,
                                                    help="Board views of the simulated calibration recording "
-                                                        "(0: skip calibration, use the true cameras).")] = 24,
+                                                        "(0: skip calibration, use the true cameras).")] = 48,
 ) -> None:
     """Run kinelab end to end on the simulated rig and summarise what it produced.
 
