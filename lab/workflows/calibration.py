@@ -158,8 +158,9 @@ def detect_board(session_path: str | os.PathLike[str], sources: Mapping[str, str
     with Session.open(path) as session:
         rig = _rig_of(session, path)
         if name in session.runs("board_detection") and not overwrite:
-            raise RunExistsError(f"session '{path}' already has a board_detection run '{name}'; pass "
-                                 "--overwrite to replace it or --name for another")
+            raise RunExistsError(f"session '{path}' already has a board_detection run '{name}' (the corners "
+                                 f"of an earlier run); reuse them with --detections {name}, or pass "
+                                 "--overwrite to detect again, or --name for another")
     opened = open_sources(rig, sources)
     board = CharucoBoard.from_definition(rig.calibration_board)
     count = len(range(0, next(iter(opened.values())).frame_count, step))
@@ -234,7 +235,10 @@ def calibrate_session(session_path: str | os.PathLike[str], *,
         if name in session.runs("calibration") and not overwrite:
             raise RunExistsError(f"session '{path}' already has a calibration run '{name}'; pass --overwrite "
                                  "to replace it or --name for another")
+    floor_views = [] if floor_view is None else [floor_view] if isinstance(floor_view, int) else list(floor_view)
     if sources:
+        views = len(range(0, open_sources(rig, sources)[rig.cameras[0].name].frame_count, step))
+        _check_floor_views(floor_views, views)
         detection_path, observations = detect_board(path, sources, step=step, name=name, overwrite=overwrite,
                                                     processes=processes, progress=progress)
         board_definition = rig.calibration_board
@@ -254,7 +258,7 @@ def calibrate_session(session_path: str | os.PathLike[str], *,
         on_preflight(report)
     report.check()
     result = calibrate(observations, options)
-    floor_views = [] if floor_view is None else [floor_view] if isinstance(floor_view, int) else list(floor_view)
+    _check_floor_views(floor_views, observations.view_count)
     if floor_views:
         width_mm, height_mm = CharucoBoard.from_definition(board_definition).size_mm
         result = result.in_arena_frame(arena_frame_for_floor_view(
@@ -273,6 +277,13 @@ def calibrate_session(session_path: str | os.PathLike[str], *,
                                            overwrite=overwrite)
             logged.add_output(run)
     return CalibrationSummary(run, detection_path, report, result, tuple(images))
+
+
+def _check_floor_views(floor_views: list[int], views: int) -> None:
+    bad = [v for v in floor_views if not 0 <= v < views]
+    if bad:
+        raise InputDataError(f"--floor-view {bad[0]}: the recording has views 0..{views - 1} (after the frame "
+                             "step); give the index of a view with the board flat on the floor")
 
 
 def _write_coverage_images(report: PreflightReport, out_dir: Path) -> Iterator[Path]:
