@@ -86,6 +86,11 @@ def run(
                                                             "(default: <session>-calibration/).")] = None,
     processes: Annotated[Optional[int], typer.Option("--processes", min=1, show_default=False,
                                                      help="Detection processes (default: all CPUs).")] = None,
+    free_tangential: Annotated[bool, typer.Option("--free-tangential",
+                                                  help="Also fit the tangential distortion p1, p2.")] = False,
+    free_k3: Annotated[bool, typer.Option("--free-k3", help="Also fit the radial term k3.")] = False,
+    max_rms_px: Annotated[float, typer.Option("--max-rms-px", min=0.01,
+                                              help="Refuse a solve whose inlier RMS ends above this.")] = 2.0,
     name: Annotated[str, typer.Option("--name", help="Name of the runs written.")] = "board",
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace runs of that name.")] = False,
 ) -> None:
@@ -93,7 +98,11 @@ def run(
     detections allow (pre-flight), solve intrinsics and extrinsics by bundle adjustment, put
     the cameras in the arena frame and store /calibration/NAME."""
     from lab.workflows.calibration import calibrate_session
+    from recon.calibration.bundle import BundleOptions
+    from recon.calibration.solve import CalibrationOptions
 
+    options = CalibrationOptions(bundle=BundleOptions(free_tangential=free_tangential, free_k3=free_k3),
+                                 max_rms_px=max_rms_px)
     sources = _pairs(video, "--video")
     for camera, path in _pairs(images, "--images").items():
         if camera in sources:
@@ -111,7 +120,8 @@ def run(
 
         summary = calibrate_session(session, sources=sources or None, detection_run=detections, step=step,
                                     floor_view=floor_view or None, name=name, overwrite=overwrite, report_dir=report_dir,
-                                    processes=processes, progress=progress, on_preflight=_print_preflight)
+                                    processes=processes, options=options, progress=progress,
+                                    on_preflight=_print_preflight)
     _print_result(summary)
 
 
