@@ -430,3 +430,29 @@ def test_export_and_import(solved: Path, rig, tmp_path: Path, capsys: pytest.Cap
     _fail(capsys, ["calibrate", "import", solved, foreign, "--format", "anipose", "--name", "foreign"],
           InputDataError.exit_code, "cameras ['side'] are not cameras of the session's rig")
     assert _runs(solved, "calibration") == ["board", "imported", "opencv", "truth"]
+
+
+def test_videos_give_the_same_detections_as_image_folders(recording: dict[str, Path], session: Path,
+                                                          calibrated: tuple[Path, str], tmp_path: Path) -> None:
+    """The same recording as lossless FFV1 videos (what a rig records) stores identical corners."""
+    videos = {}
+    for camera, folder in recording.items():
+        images = sorted(folder.glob("*.png"))
+        first = cv2.imread(str(images[0]), cv2.IMREAD_GRAYSCALE)
+        target = tmp_path / f"{camera}.mkv"
+        writer = cv2.VideoWriter(str(target), cv2.VideoWriter_fourcc(*"FFV1"), 25, first.shape[::-1], isColor=False)
+        if not writer.isOpened():
+            pytest.skip("this OpenCV build cannot write FFV1 videos")
+        for image in images:
+            writer.write(cv2.imread(str(image), cv2.IMREAD_GRAYSCALE))
+        writer.release()
+        videos[camera] = target
+    args = [part for camera, video in videos.items() for part in ("--video", f"{camera}={video}")]
+    assert _lab("calibrate", "run", session, *args, *_floor(), "--processes", 1) == 0
+    with Session.open(session) as s, Session.open(calibrated[0]) as reference:
+        from_videos, _, frames, _ = read_board_detections(s, "board")
+        from_images, _, _, _ = read_board_detections(reference, "board")
+        _assert_same_cameras(read_calibration(s, "board"), read_calibration(reference, "board"), 1e-9)
+    np.testing.assert_array_equal(frames, np.arange(VIEWS))
+    for field in ("camera", "view", "corner", "uv_px"):
+        np.testing.assert_array_equal(getattr(from_videos, field), getattr(from_images, field), err_msg=field)
