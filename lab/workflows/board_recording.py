@@ -1,9 +1,9 @@
 """A simulated calibration recording: the rig's ChArUco board rendered through the simulated
 cameras, one image folder per camera (what `lab calibrate` reads from a real rig's videos).
 
-Views 0-2 are the board lying flat on the arena floor: view 0 centred on the arena origin with
-its x axis along the arena's x, views 1 and 2 shifted on the floor (give all three as floor
-views, view 0 first: the floor plane is then fitted to three boards); the other views are the
+Views 0-4 are the board lying flat on the arena floor: view 0 centred on the arena origin with
+its x axis along the arena's x, views 1-4 shifted towards the arena's corners (give all five as
+floor views, view 0 first: the floor plane is then fitted to five boards); the other views are the
 board held at random poses in the arena (:func:`recon.calibration.render.random_board_poses`).
 """
 
@@ -23,10 +23,10 @@ from lab.workflows.simulation import cameras_from_rig
 log = logging.getLogger(__name__)
 
 #: Views of a simulated board recording with the board on the floor (the first at the origin).
-FLOOR_VIEWS = (0, 1, 2)
+FLOOR_VIEWS = (0, 1, 2, 3, 4)
 #: The floor view whose board centre is the arena origin.
 FLOOR_VIEW = FLOOR_VIEWS[0]
-_FLOOR_SHIFTS_MM = ((0.0, 0.0), (180.0, 120.0), (-180.0, -120.0))
+_FLOOR_SHIFTS_MM = ((0.0, 0.0), (300.0, 200.0), (-300.0, -200.0), (300.0, -200.0), (-300.0, 200.0))
 
 
 def floor_pose(width_mm: float, height_mm: float, shift_mm: tuple[float, float] = (0.0, 0.0)
