@@ -15,8 +15,9 @@ FIRMWARE = Path(__file__).resolve().parents[2] / "firmware"
                     reason="arm-none-eabi-gcc not installed (Debian: gcc-arm-none-eabi)")
 @pytest.mark.skipif(shutil.which("make") is None, reason="make not installed")
 def test_arm_build() -> None:
-    proc = subprocess.run(["make", "-C", str(FIRMWARE), "arm"], capture_output=True, text=True,
+    # -B: always compile (an up-to-date library would prove nothing about this checkout)
+    proc = subprocess.run(["make", "-B", "-C", str(FIRMWARE), "arm"], capture_output=True, text=True,
                           timeout=300)
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    assert "ARM OK" in proc.stdout or "Nothing to be done" in proc.stdout
+    assert "ARM OK" in proc.stdout
     assert (FIRMWARE / "build" / "arm" / "libklcore.a").is_file()
