@@ -19,7 +19,7 @@ CORE_HDR := $(wildcard core/*.h)
 HOST_OBJ := $(patsubst core/%.c,$(HOST)/%.o,$(CORE_SRC))
 ARM_OBJ := $(patsubst core/%.c,$(ARMB)/%.o,$(CORE_SRC))
 
-.PHONY: all lib tools test arm clean
+.PHONY: all lib tools test arm clean sim
 all: lib tools $(HOST)/test_core
 
 lib: $(HOST)/libklcore.a
@@ -39,6 +39,17 @@ $(HOST)/test_core: tests/test_core.c $(HOST)/libklcore.a $(CORE_HDR)
 
 $(HOST)/packet_tool: tools/packet_tool.c $(HOST)/libklcore.a $(CORE_HDR)
 	$(CC) $(CFLAGS_HOST) -Icore $< $(HOST)/libklcore.a -o $@
+
+# Pseudo-terminal simulator of the board (sim/): prints its slave path, serves the device.
+SIM_SRC := sim/device.c sim/pty_main.c
+SIM_OBJ := $(patsubst sim/%.c,$(HOST)/sim_%.o,$(SIM_SRC))
+sim: $(HOST)/kl_pty_sim
+
+$(HOST)/sim_%.o: sim/%.c sim/device.h $(CORE_HDR) | $(HOST)
+	$(CC) $(CFLAGS_HOST) -Icore -Isim -c $< -o $@
+
+$(HOST)/kl_pty_sim: $(SIM_OBJ) $(HOST)/libklcore.a
+	$(CC) $(CFLAGS_HOST) $(SIM_OBJ) $(HOST)/libklcore.a -o $@
 
 test: $(HOST)/test_core $(HOST)/packet_tool
 	./$(HOST)/test_core
