@@ -191,12 +191,7 @@ class Run:
         ValueError
             If ``dims`` does not fit the data or a name/unit is unknown.
         """
-        rel = self._rel(path, allow_root=False)
-        file = self._file()
-        target = f"{self._tmp}/{rel}"
-        if target in file:
-            raise SessionError(f"'{self.path}/{rel}' was already written in this run of "
-                               f"'{self._session.path}'")
+        file, target, rel = self._new_dataset(path)
         write_dataset(file, target, data, dims, units, attrs, compression)
         return f"{self.path}/{rel}"
 
@@ -224,12 +219,7 @@ class Run:
         SessionError
             If the run is no longer open or the dataset was already written.
         """
-        rel = self._rel(path, allow_root=False)
-        file = self._file()
-        target = f"{self._tmp}/{rel}"
-        if target in file:
-            raise SessionError(f"'{self.path}/{rel}' was already written in this run of "
-                               f"'{self._session.path}'")
+        file, target, rel = self._new_dataset(path)
         ds = create_empty_dataset(file, target, shape, dtype, dims, units, attrs, compression, chunk_rows)
         return RunArray(self, ds, f"{self.path}/{rel}")
 
@@ -321,6 +311,16 @@ class Run:
                                "it can no longer be written")
         self._session._check_writable(f"run '{self.path}'")
         return self._session._h5()
+
+    def _new_dataset(self, path: str) -> tuple[h5py.File, str, str]:
+        """The file, the absolute target and the run-relative path of a dataset not yet written."""
+        rel = self._rel(path, allow_root=False)
+        file = self._file()
+        target = f"{self._tmp}/{rel}"
+        if target in file:
+            raise SessionError(f"'{self.path}/{rel}' was already written in this run of "
+                               f"'{self._session.path}'")
+        return file, target, rel
 
     def _rel(self, path: str, *, allow_root: bool) -> str:
         if not isinstance(path, str) or path.startswith("/"):

@@ -4,6 +4,7 @@ export calibrations in the formats other tools use."""
 from __future__ import annotations
 
 import math
+import statistics
 from enum import Enum
 from pathlib import Path
 from typing import Annotated, Optional
@@ -131,7 +132,7 @@ def _print_preflight(report) -> None:
               markup=False, highlight=False)
     for c, camera in enumerate(report.camera_names):
         corners = report.corners_per_detection(c)
-        median = f"{float(_median(corners)):.0f}" if len(corners) else "-"
+        median = f"{statistics.median(corners.tolist()):.0f}" if len(corners) else "-"
         out.print(f"  {camera}: {int(report.detections_per_camera[c])} views, {median} corners, "
                   f"{report.coverage_fraction[c]:.0%} of the image", markup=False, highlight=False)
     header = " ".join(f"{n:>8}" for n in report.camera_names)
@@ -142,12 +143,6 @@ def _print_preflight(report) -> None:
     if len(report.groups) > 1:
         out.print(f"  camera groups without shared views: {list(map(list, report.groups))}", markup=False,
                   highlight=False)
-
-
-def _median(values) -> float:
-    import numpy as np
-
-    return float(np.median(values))
 
 
 def _print_result(summary) -> None:

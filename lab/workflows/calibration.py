@@ -113,8 +113,8 @@ def _rig_of(session: Session, path: Path) -> Rig:
     return parse_rig(text, source=f"{path}:/rig")
 
 
-def open_sources(rig: Rig, sources: Mapping[str, str | os.PathLike[str]]) -> dict[str, FrameSource]:
-    """One checked recording per rig camera, all of the same length."""
+def open_sources(rig: Rig, sources: Mapping[str, str | os.PathLike[str] | FrameSource]) -> dict[str, FrameSource]:
+    """One checked recording per rig camera, all of the same length (sources already opened are kept)."""
     names = [c.name for c in rig.cameras]
     unknown = sorted(set(sources) - set(names))
     if unknown:
@@ -123,7 +123,8 @@ def open_sources(rig: Rig, sources: Mapping[str, str | os.PathLike[str]]) -> dic
     if missing:
         raise InputDataError(f"no calibration recording for camera(s) {missing}; give one per camera "
                              f"(e.g. --video {missing[0]}=FILE)")
-    opened = {n: FrameSource.open(sources[n], n) for n in names}
+    opened = {n: sources[n] if isinstance(sources[n], FrameSource) else FrameSource.open(sources[n], n)
+              for n in names}
     lengths = {n: s.frame_count for n, s in opened.items()}
     if len(set(lengths.values())) > 1:
         raise InputDataError(f"the calibration recordings have different lengths {lengths}; they must be "
@@ -143,7 +144,8 @@ class CalibrationSummary:
     images: tuple[Path, ...]
 
 
-def detect_board(session_path: str | os.PathLike[str], sources: Mapping[str, str | os.PathLike[str]], *,
+def detect_board(session_path: str | os.PathLike[str],
+                 sources: Mapping[str, str | os.PathLike[str] | FrameSource], *,
                  step: int = 1, name: str = "board", overwrite: bool = False, processes: int | None = None,
                  progress: CalibrationProgress | None = None) -> tuple[str, BoardObservations]:
     """Detect the rig's ChArUco board in every camera's recording; store ``/board_detection/<name>``."""
@@ -182,7 +184,7 @@ def detect_board(session_path: str | os.PathLike[str], sources: Mapping[str, str
     observations = BoardObservations.create([c.name for c in rig.cameras], sizes, board.corner_points_mm,
                                             detections)
     with Session.open(path, "r+") as session:
-        with session.step("calibrate detect", {"sources": {k: str(v) for k, v in sources.items()},
+        with session.step("calibrate detect", {"sources": {k: str(v.path) for k, v in opened.items()},
                                                "step": step, "name": name}) as logged:
             run = write_board_detections(session, name, observations, board=rig.calibration_board,
                                          frames=np.arange(count) * step,
@@ -237,9 +239,9 @@ def calibrate_session(session_path: str | os.PathLike[str], *,
                                  "to replace it or --name for another")
     floor_views = [] if floor_view is None else [floor_view] if isinstance(floor_view, int) else list(floor_view)
     if sources:
-        views = len(range(0, open_sources(rig, sources)[rig.cameras[0].name].frame_count, step))
-        _check_floor_views(floor_views, views)
-        detection_path, observations = detect_board(path, sources, step=step, name=name, overwrite=overwrite,
+        opened = open_sources(rig, sources)
+        _check_floor_views(floor_views, len(range(0, opened[rig.cameras[0].name].frame_count, max(step, 1))))
+        detection_path, observations = detect_board(path, opened, step=step, name=name, overwrite=overwrite,
                                                     processes=processes, progress=progress)
         board_definition = rig.calibration_board
     else:
@@ -249,6 +251,7 @@ def calibrate_session(session_path: str | os.PathLike[str], *,
                                        "recordings (--video CAMERA=FILE or --images CAMERA=FOLDER)")
             observations, board_definition, _, stored = read_board_detections(session, detection_run)
             detection_path = session.run_path("board_detection", stored)
+    _check_floor_views(floor_views, observations.view_count)
     options = options or CalibrationOptions()
     report = preflight(observations, min_corners=options.min_corners, min_detections=options.min_detections,
                        min_shared_views=options.min_shared_views, coverage_grid=options.coverage_grid)
@@ -258,7 +261,6 @@ def calibrate_session(session_path: str | os.PathLike[str], *,
         on_preflight(report)
     report.check()
     result = calibrate(observations, options)
-    _check_floor_views(floor_views, observations.view_count)
     if floor_views:
         width_mm, height_mm = CharucoBoard.from_definition(board_definition).size_mm
         result = result.in_arena_frame(arena_frame_for_floor_view(

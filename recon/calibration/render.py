@@ -28,6 +28,7 @@ from scipy.interpolate import RectBivariateSpline
 from lab.errors import InputDataError
 from recon.calibration.board import CharucoBoard
 from recon.camera import Camera, CameraSet, project, undistort_points
+from recon.rotations import rotation_matrix_from_rvec
 
 logger = logging.getLogger(__name__)
 
@@ -249,12 +250,6 @@ def _closest_point_to_axes(cameras: tuple[Camera, ...]) -> np.ndarray:
     return np.linalg.solve(normal, rhs)
 
 
-def _rotate(vector: np.ndarray, axis: np.ndarray, angle: float) -> np.ndarray:
-    """Rodrigues' rotation of ``vector`` about the unit ``axis`` by ``angle`` rad."""
-    return (vector * np.cos(angle) + np.cross(axis, vector) * np.sin(angle)
-            + axis * (axis @ vector) * (1 - np.cos(angle)))
-
-
 def _perpendicular_basis(direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     helper = np.array([0.0, 0.0, 1.0]) if abs(direction[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
     first = np.cross(direction, helper)
@@ -328,7 +323,7 @@ def random_board_poses(board: CharucoBoard, cameras: Camera | CameraSet | Sequen
         first, second = _perpendicular_basis(facing)
         azimuth = rng.uniform(0.0, 2 * np.pi)
         tilt_axis = np.cos(azimuth) * first + np.sin(azimuth) * second
-        front = _rotate(facing, tilt_axis, np.radians(rng.uniform(0.0, max_tilt_deg)))
+        front = rotation_matrix_from_rvec(tilt_axis * np.radians(rng.uniform(0.0, max_tilt_deg))) @ facing
         z_axis = -front  # the printed side faces board -z (see recon.calibration.board)
         first, second = _perpendicular_basis(z_axis)
         roll = np.radians(rng.uniform(-max_roll_deg, max_roll_deg))
