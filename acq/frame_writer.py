@@ -45,6 +45,7 @@ import threading
 import time
 import uuid
 from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Self
 
@@ -57,7 +58,7 @@ from lab.provenance import utc_now
 from lab.session_io import set_labels
 
 __all__ = [
-    "CAMERAS_GROUP", "FrameWriter", "complete_frames", "make_swmr_capable",
+    "CAMERAS_GROUP", "FrameWriter", "StreamSpec", "complete_frames", "make_swmr_capable",
     "recover_recording",
 ]
 
@@ -182,6 +183,49 @@ def recover_recording(path: str | os.PathLike[str]) -> dict[str, int]:
     return lengths
 
 
+@dataclass(frozen=True)
+class StreamSpec:
+    """A growable dataset recorded alongside the frames (see ``FrameWriter(streams=...)``).
+
+    Attributes
+    ----------
+    dtype
+        NumPy dtype of the values.
+    row_shape
+        Shape of one row (``()`` for a 1-D stream).
+    dims
+        Axis names, the first being the growing one.
+    units
+        Units (``lab.axes`` vocabulary).
+    attrs
+        Extra attributes.
+    chunk_rows
+        Rows per HDF5 chunk.
+    """
+
+    dtype: Any
+    row_shape: tuple[int, ...]
+    dims: tuple[str, ...]
+    units: str
+    attrs: Mapping[str, Any] = field(default_factory=dict)
+    chunk_rows: int = 4096
+
+
+class _Stream:
+    def __init__(self, ds: h5py.Dataset) -> None:
+        self.ds = ds
+        self.pending: list[np.ndarray] = []
+
+    def write(self) -> None:
+        if self.pending:
+            rows = np.concatenate(self.pending)
+            self.pending = []
+            start = self.ds.shape[0]
+            self.ds.resize(start + len(rows), axis=0)
+            self.ds[start:] = rows
+        self.ds.flush()
+
+
 class _CameraBuffer:
     """Frames of one camera waiting to be written (a preallocated block)."""
 
@@ -227,6 +271,15 @@ class FrameWriter:
     on_flush
         Called after every flush with the frames written per camera (in the writer's
         thread), e.g. to update a status display.
+    compression
+        ``None`` (raw pixels, ``chunk_frames`` frames per chunk) or ``"lzf"`` (HDF5's
+        built-in lossless LZF filter, one frame per chunk; fast, and far smaller for
+        mostly uniform images).
+    streams
+        Other growable datasets recorded alongside the frames (trigger and IMU packets):
+        absolute path -> :class:`StreamSpec`. They are created before SWMR writing starts
+        (HDF5 cannot create datasets afterwards), filled with :meth:`append_rows` and
+        flushed with the frames, so a crash keeps them up to the last flush as well.
 
     Raises
     ------
@@ -241,8 +294,13 @@ class FrameWriter:
                  chunk_frames: int | None = None, threaded: bool = False,
                  queue_frames: int = 256, allow_drops: bool = False,
                  camera_attrs: Mapping[str, Mapping[str, Any]] | None = None,
-                 on_flush: Callable[[dict[str, int]], None] | None = None) -> None:
+                 on_flush: Callable[[dict[str, int]], None] | None = None,
+                 compression: str | None = None,
+                 streams: Mapping[str, StreamSpec] | None = None) -> None:
         self.path = Path(path)
+        if compression not in (None, "lzf"):
+            raise InputDataError(f"frame compression must be None or 'lzf', got {compression!r}")
+        self.compression = compression
         if not cameras:
             raise InputDataError("FrameWriter needs at least one camera")
         shapes: dict[str, tuple[int, int]] = {}
@@ -272,8 +330,9 @@ class FrameWriter:
         except OSError as exc:
             raise SessionError(f"cannot open session '{self.path}' for recording: {exc}") from exc
         try:
-            self._ds = self._create_datasets(shapes, chunk_frames or buffer_frames,
-                                             camera_attrs or {})
+            chunk = 1 if compression else (chunk_frames or buffer_frames)
+            self._ds = self._create_datasets(shapes, chunk, camera_attrs or {})
+            self._streams = self._create_streams(streams or {})
             self._file.attrs["modified_utc"] = utc_now()
             self._file.flush()
             self._file.swmr_mode = True
@@ -304,7 +363,8 @@ class FrameWriter:
             group.attrs.update(dict(camera_attrs.get(name, {})))
             frames = group.create_dataset("frames", shape=(0, height, width),
                                           maxshape=(None, height, width), dtype=np.uint8,
-                                          chunks=(chunk, height, width))
+                                          chunks=(chunk, height, width),
+                                          compression=self.compression)
             set_labels(frames, (FRAME, ROW, COL), "1")
             out[name] = {"frames": frames}
             for meta, (units, attrs) in _META.items():
@@ -313,6 +373,20 @@ class FrameWriter:
                 set_labels(ds, (FRAME,), units)
                 ds.attrs.update(attrs)
                 out[name][meta] = ds
+        return out
+
+    def _create_streams(self, specs: Mapping[str, StreamSpec]) -> dict[str, _Stream]:
+        out: dict[str, _Stream] = {}
+        for where, spec in specs.items():
+            if not where.startswith("/acquisition/") or where in self._file:
+                raise SessionError(f"stream '{where}' in '{self.path}' must be a new dataset "
+                                   "under /acquisition")
+            ds = self._file.create_dataset(where, shape=(0, *spec.row_shape),
+                                           maxshape=(None, *spec.row_shape), dtype=spec.dtype,
+                                           chunks=(spec.chunk_rows, *spec.row_shape))
+            set_labels(ds, spec.dims, spec.units)
+            ds.attrs.update(dict(spec.attrs))
+            out[where] = _Stream(ds)
         return out
 
     # ------------------------------------------------------------------ public API
@@ -339,12 +413,19 @@ class FrameWriter:
         return {name: buf.dropped for name, buf in self._buffers.items()}
 
     @property
+    def queue_fill(self) -> float:
+        """Fraction of the threaded writer's queue in use (0 when synchronous)."""
+        if self._queue is None:
+            return 0.0
+        return self._queue.qsize() / max(self._queue.maxsize, 1)
+
+    @property
     def written(self) -> dict[str, int]:
         """Frames in the file per camera (written, not necessarily flushed yet)."""
         return {name: buf.written for name, buf in self._buffers.items()}
 
     def append(self, camera: str, image: np.ndarray, frame_id: int, timestamp_ns: int,
-               host_ns: int) -> None:
+               host_ns: int, *, copy: bool = True) -> None:
         """Add one frame.
 
         Parameters
@@ -359,6 +440,9 @@ class FrameWriter:
             Camera clock at exposure, ns.
         host_ns
             Host monotonic clock when the frame was received, ns.
+        copy
+            Threaded mode: queue a copy of ``image`` (``False``: the caller hands the
+            array over and must not change it afterwards, which saves a copy per frame).
 
         Raises
         ------
@@ -393,12 +477,34 @@ class FrameWriter:
                 self._maybe_flush()
             return
         try:
-            self._queue.put_nowait((camera, image.copy(), meta))
+            self._queue.put_nowait((camera, image.copy() if copy else image, meta))
         except queue.Full:
             buf.dropped += 1
             if buf.dropped == 1 or buf.dropped % 100 == 0:
                 log.warning("writer queue full: dropped frame %d of camera %s (%d dropped)",
                             meta[0], camera, buf.dropped)
+
+    def append_rows(self, stream: str, rows: np.ndarray) -> None:
+        """Add rows to one of the ``streams`` (written at the next flush; thread-safe).
+
+        Parameters
+        ----------
+        stream
+            Its absolute path as given at construction.
+        rows
+            (n, *row_shape) values of the stream's dtype (converted).
+        """
+        if self._closed:
+            raise SessionError(f"FrameWriter for '{self.path}' is closed; cannot append to {stream}")
+        target = self._streams.get(stream)
+        if target is None:
+            raise InputDataError(f"unknown stream {stream!r}; this recording has {sorted(self._streams)}")
+        rows = np.asarray(rows, dtype=target.ds.dtype)
+        if rows.shape[1:] != target.ds.shape[1:]:
+            raise InputDataError(f"rows for {stream} must have shape (n, *{target.ds.shape[1:]}), "
+                                 f"got {rows.shape}")
+        with self._lock:
+            target.pending.append(rows)
 
     def flush(self) -> None:
         """Write all buffered frames and flush the file now (synchronous mode, or in the
@@ -430,14 +536,25 @@ class FrameWriter:
             if self._error is None:
                 with self._lock:
                     self._flush()
+        except (OSError, RuntimeError) as exc:
+            self._error = exc
         finally:
-            self._file.close()
-        with h5py.File(self.path, "r+") as file:
-            file.attrs["modified_utc"] = utc_now()
-            for name, buf in self._buffers.items():
-                group = file[f"{CAMERAS_GROUP}/{name}"]
-                group.attrs["frame_count"] = buf.written
-                group.attrs["writer_dropped_frames"] = buf.dropped
+            try:
+                self._file.close()
+            except (OSError, RuntimeError) as exc:
+                self._error = self._error or exc
+        try:
+            with h5py.File(self.path, "r+") as file:
+                file.attrs["modified_utc"] = utc_now()
+                for name, buf in self._buffers.items():
+                    group = file[f"{CAMERAS_GROUP}/{name}"]
+                    group.attrs["frame_count"] = buf.written
+                    group.attrs["writer_dropped_frames"] = buf.dropped
+        except (OSError, RuntimeError) as exc:  # e.g. the disk filled up
+            self._raise_thread_error()
+            raise DataLossError(f"closing recording '{self.path}' failed: {exc}; frames after the "
+                                "last flush may be lost (acq.frame_writer.recover_recording "
+                                "keeps every complete frame)") from exc
         log.info("closed recording %s: frames %s, dropped %s", self.path, self.written,
                  self.dropped)
         self._raise_thread_error()
@@ -487,6 +604,8 @@ class FrameWriter:
         for datasets in self._ds.values():
             for name in ("frames", *_META):
                 datasets[name].flush()
+        for stream in self._streams.values():
+            stream.write()
         self._file.flush()
         self._last_flush = time.monotonic()
         self.flush_count += 1

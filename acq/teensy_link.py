@@ -235,6 +235,11 @@ class TeensyLink:
             return now < end
         return True
 
+    def run_active(self) -> bool:
+        """Whether the current run still has triggers to come (False once all are due,
+        or without a run)."""
+        return self._running(time.monotonic())
+
     def _check_stall(self, now: float) -> None:
         run = self._run
         if run is None or not self._running(now):
@@ -283,15 +288,17 @@ class TeensyLink:
         self.send(packet_cls, **fields_)
         deadline = time.monotonic() + timeout
         kept: list[tp.Packet] = []
+        reply: tp.Packet | None = None
         try:
-            while time.monotonic() < deadline:
-                for packet in self._poll():
+            while reply is None and time.monotonic() < deadline:
+                for packet in self._poll():  # keep what arrives after the reply, too
                     self._track(packet)
-                    if isinstance(packet, reply_cls):
-                        return packet
+                    if reply is None and isinstance(packet, reply_cls):
+                        reply = packet
+                        continue
                     self._check_error(packet)
                     kept.append(packet)
-            return None
+            return reply
         finally:
             self._pending.extend(kept)
 
@@ -383,8 +390,10 @@ class TeensyLink:
         while self._running(time.monotonic()):
             if deadline is not None and time.monotonic() > deadline:
                 raise HardwareError(f"{self.port}: run not finished within {timeout:g} s")
-            self._pending.extend(self.read_packets(0.05))
-        self._pending.extend(self.read_packets(0.0))
+            more = self.read_packets(0.05)  # before touching _pending: it swaps the list
+            self._pending.extend(more)
+        more = self.read_packets(0.0)  # before touching _pending: it swaps the list
+        self._pending.extend(more)
         return list(run.triggers)
 
     def _status(self, cmd: type[tp.Packet], timeout: float, retries: int) -> tp.Status:
@@ -408,7 +417,8 @@ class TeensyLink:
             No STATUS, or the device reported ERROR (e.g. NOT_RUNNING).
         """
         status = self._status(tp.Stop, timeout, retries)
-        self._pending.extend(self.read_packets(0.0))  # anything sent before STATUS
+        more = self.read_packets(0.0)  # sent before STATUS; read first: it swaps _pending
+        self._pending.extend(more)
         return status
 
     def get_status(self, timeout: float = 1.0, retries: int = 2) -> tp.Status:

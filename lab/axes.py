@@ -31,13 +31,14 @@ BOUND = "bound"  # (low, high)
 SEGMENT = "segment"  # a block of frames processed together (e.g. one EM fit of a reconstruction)
 VIEW = "view"  # one synchronised frame of a calibration recording (a board pose)
 OBSERVATION = "observation"  # one row of a flat table of detections (e.g. board corners)
+BYTE = "byte"  # one byte of a raw device record (e.g. the 14 MPU-9250 data registers)
 
 #: Every axis name a session may use.
 AXES: frozenset[str] = frozenset(
     {
         FRAME, CAMERA, MARKER, JOINT, BONE, LENGTH_GROUP, STATE, STATE2, ITERATION,
         SAMPLE, TRIGGER, CLOCK_PAIR, RECORD, XY, XYZ, ROW, COL, COEFFICIENT, PAW, STATISTIC, BOUND, SEGMENT,
-        VIEW, OBSERVATION,
+        VIEW, OBSERVATION, BYTE,
     }
 )
 
@@ -54,6 +55,7 @@ UNITS: dict[str, str] = {
     "us": "microsecond",
     "s": "second (durations such as wall times)",
     "Hz": "hertz",
+    "degC": "degree Celsius",
 }
 
 

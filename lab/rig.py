@@ -25,11 +25,17 @@ import re
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import (BaseModel, ConfigDict, Field, PrivateAttr, Strict, model_validator)
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, Strict, model_validator
 
 from lab.errors import RigFileError
-from lab.validation import (Problems, format_number, parse_toml_model,
-                            raise_problems, show_value, suggest)
+from lab.validation import (
+    Problems,
+    format_number,
+    parse_toml_model,
+    raise_problems,
+    show_value,
+    suggest,
+)
 
 log = logging.getLogger(__name__)
 
@@ -111,6 +117,10 @@ class SimCamera(_Model):
         Drift of the camera clock against the sync master clock, in parts per million.
     timestamp_jitter_ns
         Standard deviation of the camera's timestamp noise, ns.
+    fault_drop_every
+        Simulated fault: the camera loses every n-th frame (0: never).
+    fault_vanish_after
+        Simulated fault: the camera stops answering after n frames, as if unplugged (0: never).
     """
 
     position_mm: _Vec3
@@ -120,6 +130,8 @@ class SimCamera(_Model):
     principal_point_px: tuple[_Float, _Float] | None = None
     clock_drift_ppm: _Float = Field(default=0.0, ge=-1000, le=1000)
     timestamp_jitter_ns: _Float = Field(default=0.0, ge=0)
+    fault_drop_every: _Int = Field(default=0, ge=0)
+    fault_vanish_after: _Int = Field(default=0, ge=0)
 
     @model_validator(mode="after")
     def _check_pose(self) -> SimCamera:
@@ -296,7 +308,10 @@ class Storage(_Model):
     directory
         Output folder; a relative path is relative to the working directory of the command.
     video
-        Writer: "raw" frames, "hdf5" (one chunk per frame) or "magicyuv" (lossless via ffmpeg).
+        How frames are stored while recording: "raw" (uncompressed pixels in the session,
+        HDF5 SWMR), "lzf" (the same with HDF5's lossless LZF filter: fast, and much smaller
+        for mostly uniform images), "hdf5" (an alias of "raw"); "magicyuv" is reserved for a
+        live lossless video file (convert afterwards with ``lab transcode`` meanwhile).
     queue_frames
         Bounded queue per camera writer, in frames (>= 4).
     min_free_gb
@@ -306,7 +321,7 @@ class Storage(_Model):
     """
 
     directory: _Str = "."
-    video: Literal["raw", "hdf5", "magicyuv"] = "raw"
+    video: Literal["raw", "lzf", "hdf5", "magicyuv"] = "raw"
     queue_frames: _Int = Field(default=256, ge=4)
     min_free_gb: _Float = Field(default=10.0, ge=0)
     flush_interval_s: _Float = Field(default=1.0, gt=0, le=1)

@@ -20,14 +20,20 @@ def demo(
     seed: Annotated[int, typer.Option("--seed", min=0, help="Random seed.")] = 0,
     reconstruct_frames: Annotated[int, typer.Option("--reconstruct-frames", min=0,
                                                     help="Reconstruct this many first frames (0: skip).")] = 300,
+    capture: Annotated[bool, typer.Option("--capture/--no-capture",
+                                          help="Record the frames from the simulated cameras first (real "
+                                               "time: 100 Hz x FRAMES); --no-capture simulates the "
+                                               "acquisition metadata only.")] = True,
     calibration_views: Annotated[int, typer.Option("--calibration-views", min=0,
                                                    help="Board views of the simulated calibration recording "
                                                         "(0: skip calibration, use the true cameras).")] = 48,
 ) -> None:
     """Run kinelab end to end on the simulated rig and summarise what it produced.
 
-    Today: simulate a recording (cameras, triggers, detections, labels, ground truth) into
-    OUT/session.h5, check its parts against each other, calibrate the cameras from a simulated
+    Today: record OUT/session.h5 from the simulated rig in real time (simulated cameras filming
+    the simulated animal, the Teensy firmware simulator when it is built, simulated IMUs), with
+    the reconciliation; add the simulation's detections, labels and ground truth for the same
+    frames, check its parts against each other, calibrate the cameras from a simulated
     ChArUco recording (board images rendered through the simulated cameras) compared with the
     true cameras, learn the animal's skeleton from the labelled frames with that calibration,
     compared with the true one, and reconstruct the first frames with the ACM and the learned
@@ -37,7 +43,11 @@ def demo(
     from lab.errors import SessionError
     from lab.rig import load_rig
     from lab.session import Session
-    from lab.workflows.simulation import SimulationSettings, check_simulated_session, simulate_session
+    from lab.workflows.simulation import (
+        SimulationSettings,
+        check_simulated_session,
+        simulate_session,
+    )
 
     if out.exists() and not out.is_dir():
         raise SessionError(f"--out {out}: expected a folder for the demo's session, got an existing file")
@@ -49,8 +59,10 @@ def demo(
     console = consoles.stdout()
     rig_file = load_rig(rig)
     console.print(f"kinelab demo on rig '{rig_file.name}' ({rig})", markup=False, highlight=False)
+    if capture:
+        _capture(console, rig_file, session_path, frames, seed)
     summary = simulate_session(rig_file, session_path, SimulationSettings(frames=frames, seed=seed),
-                               overwrite=True)
+                               overwrite=True, captured=capture)
     print_simulation(console, summary)
     print_consistency(console, check_simulated_session(session_path))
     calibration = _calibrate(console, rig_file, session_path, out, calibration_views, seed) \
@@ -72,6 +84,29 @@ def demo(
         steps = [record["command"] for record in session.provenance()]
     console.print(f"  provenance {', '.join(steps)}; inspect it with: lab inspect {session_path}",
                   markup=False, highlight=False)
+
+
+def _capture(console, rig, session_path: Path, frames: int, seed: int) -> None:
+    """Record the simulated rig for ``frames`` triggers; losses end the demo with the usual error."""
+    from lab.cli.capture import print_reconciliation
+    from lab.errors import HardwareError
+    from lab.workflows.capture import CaptureOptions, capture_session
+
+    summary = capture_session(rig, session_path, CaptureOptions(duration_s=frames / rig.sync.frame_rate_hz,
+                                                                 overwrite=True, seed=seed))
+    raw, analysis = summary.raw, summary.analysis
+    size_mb = session_path.stat().st_size / 1e6
+    console.print(f"  capture    {len(analysis.trigger_us)} triggers from {summary.master}, "
+                  f"{sum(raw.stored.values())} frames of {len(raw.cameras)} cameras and {len(raw.imu['t_us'])} "
+                  f"IMU samples recorded in {raw.wall_s:.1f} s into {session_path} ({size_mb:.0f} MB, "
+                  f"{rig.storage.video})", markup=False, highlight=False, soft_wrap=True)
+    print_reconciliation(console, analysis)
+    if analysis.errors:
+        raise HardwareError(f"the demo recording failed: {'; '.join(analysis.errors)}")
+    if not analysis.ok:  # the later stages use the metadata, not the pixels: go on, but say so
+        consoles.stderr().print("warning: the demo recording lost frames (see the reconciliation table); "
+                                "this machine was too busy to record four simulated cameras in real time",
+                                style="yellow", markup=False, highlight=False, soft_wrap=True)
 
 
 def _calibrate(console, rig, session_path: Path, out: Path, views: int, seed: int) -> str:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import logging
 import sys
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 
@@ -40,7 +40,7 @@ def _root(
     verbose: Annotated[int, typer.Option("--verbose", "-v", count=True,
                                          help="More log output (-v debug, -vv debug from all libraries).")] = 0,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Only errors on stderr.")] = False,
-    version: Annotated[Optional[bool], typer.Option("--version", callback=_version_callback,
+    version: Annotated[bool | None, typer.Option("--version", callback=_version_callback,
                                                     is_eager=True, help="Print the version and exit.")] = None,
 ) -> None:
     """kinelab: skeletal kinematics of freely moving rodents."""
@@ -48,18 +48,32 @@ def _root(
 
 
 def _register_commands() -> None:
-    from lab.cli import calibrate, demo, imports, info, inspect, learn, reconstruct, rig, simulate
+    from lab.cli import (
+        calibrate,
+        capture,
+        demo,
+        imports,
+        info,
+        inspect,
+        learn,
+        reconstruct,
+        rig,
+        simulate,
+    )
+    from lab.cli import transcode as transcode_cli
 
     app.command("info", help=info.info.__doc__)(info.info)
     app.add_typer(rig.app, name="rig")
     app.add_typer(imports.app, name="import")
     app.add_typer(calibrate.app, name="calibrate")
+    app.command("capture", help=capture.capture.__doc__)(capture.capture)
     app.command("inspect", help=inspect.inspect.__doc__)(inspect.inspect)
     app.command("simulate", help=simulate.simulate.__doc__)(simulate.simulate)
     app.command("learn-skeleton", help=learn.learn_skeleton.__doc__)(learn.learn_skeleton)
     app.command("fit-poses", help=learn.fit_poses.__doc__)(learn.fit_poses)
     app.command("reconstruct", help=reconstruct.reconstruct.__doc__)(reconstruct.reconstruct)
     app.command("demo", help=demo.demo.__doc__)(demo.demo)
+    app.command("transcode", help=transcode_cli.transcode.__doc__)(transcode_cli.transcode)
 
 
 _register_commands()

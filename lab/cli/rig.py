@@ -24,8 +24,18 @@ def _rig() -> None:
 def check(
     file: Annotated[Path, typer.Argument(help="The rig file (TOML) to validate.",
                                          show_default=False)],
+    devices: Annotated[bool, typer.Option("--devices/--no-devices",
+                                          help="Also look for the rig's devices, by id (no broadcast).")
+                       ] = True,
+    port: Annotated[str | None, typer.Option("--port", help="Teensy serial port (overrides [sync] port).")
+                    ] = None,
 ) -> None:
-    """Validate a rig file and print what it describes; every problem is listed on error."""
+    """Validate a rig file, print what it describes and list which of its devices are found.
+
+    Every problem of the file is listed on error. Devices are looked up by their ids only
+    (cameras by address or serial, the Teensy by its USB ids or --port); a missing device
+    is listed and makes the exit code non-zero.
+    """
     from recon.latent import PoseSpace
     from recon.skeleton import load_rig_skeleton
 
@@ -38,6 +48,28 @@ def check(
         f"skeleton '{skeleton.name}': {skeleton.n_joints} joints, {skeleton.n_bones} bones, "
         f"{skeleton.n_markers} markers, {PoseSpace.create(skeleton).n_state} pose components; "
         f"{rig.animal.species} bone length boxes from the allometry", markup=False, highlight=False)
+    if devices:
+        _print_devices(rig, port)
+
+
+def _print_devices(rig: Rig, port: str | None) -> None:
+    from rich.markup import escape
+
+    from acq.rig_devices import probe_devices
+    from lab.errors import HardwareError
+
+    rows = probe_devices(rig, port=port)
+    table = Table(title="devices", title_justify="left", header_style="bold")
+    for column in ("device", "kind", "id", "found", "detail"):
+        table.add_column(column)
+    for row in rows:
+        found = {True: "yes", False: "NO", None: "-"}[row["found"]]
+        table.add_row(*(escape(str(row[k])) for k in ("device", "kind", "id")), found, escape(row["detail"]),
+                      style="red" if row["found"] is False else None)
+    consoles.stdout().print(table)
+    missing = [row["device"] for row in rows if row["found"] is False]
+    if missing:
+        raise HardwareError(f"{rig.source}: device(s) not found: {', '.join(missing)} (see the table)")
 
 
 def _print_report(rig: Rig, skeleton: tuple[str, str] | Path) -> None:

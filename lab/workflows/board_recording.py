@@ -38,15 +38,15 @@ def floor_pose(width_mm: float, height_mm: float, shift_mm: tuple[float, float] 
     return rotation, -rotation @ np.array([width_mm / 2, height_mm / 2, 0.0]) + np.array([*shift_mm, 0.0])
 
 
-def simulate_board_recording(rig: Rig, out_dir: str | os.PathLike[str], *, views: int = 40, seed: int = 0,
-                             blur_sigma_px: float = 0.8, noise_sd: float = 2.0, supersampling: int = 2,
-                             progress: Callable[[int, int], None] | None = None) -> dict[str, Path]:
-    """Render ``views`` synchronised views of the board into ``out_dir/<camera>/NNNN.png``.
+def render_board_views(rig: Rig, *, views: int = 40, seed: int = 0, blur_sigma_px: float = 0.8,
+                       noise_sd: float = 2.0, supersampling: int = 2,
+                       progress: Callable[[int, int], None] | None = None) -> dict[str, list[np.ndarray]]:
+    """Render ``views`` synchronised views of the rig's board through every simulated camera.
 
     Returns
     -------
     dict
-        Camera name -> its image folder.
+        Camera name -> its ``views`` images, each (height, width) uint8.
     """
     from recon.calibration.board import CharucoBoard
     from recon.calibration.render import random_board_poses, render_board_view
@@ -59,19 +59,37 @@ def simulate_board_recording(rig: Rig, out_dir: str | os.PathLike[str], *, views
     poses += [(p.rotation, p.translation_mm)
               for p in random_board_poses(board, cameras, views - len(poses), seed=seed)]
     rng = np.random.default_rng(seed)
-    folders = {}
-    for camera in cameras:
-        folder = Path(out_dir) / camera.name
-        folder.mkdir(parents=True, exist_ok=True)
-        folders[camera.name] = folder
+    images: dict[str, list[np.ndarray]] = {camera.name: [] for camera in cameras}
     total = views * len(cameras)
     for v, (rotation, translation) in enumerate(poses):
         for c, camera in enumerate(cameras):
-            image = render_board_view(board, camera, rotation, translation, supersampling=supersampling,
-                                      blur_sigma_px=blur_sigma_px, noise_sd=noise_sd, rng=rng)
-            cv2.imwrite(str(folders[camera.name] / f"{v:04d}.png"), image)
+            images[camera.name].append(render_board_view(
+                board, camera, rotation, translation, supersampling=supersampling,
+                blur_sigma_px=blur_sigma_px, noise_sd=noise_sd, rng=rng))
             if progress is not None:
                 progress(v * len(cameras) + c + 1, total)
-    log.info("rendered %d views of the board (%s) in %d cameras into %s", views, board.describe(), len(cameras),
-             out_dir)
+    log.info("rendered %d views of the board (%s) in %d cameras", views, board.describe(), len(cameras))
+    return images
+
+
+def simulate_board_recording(rig: Rig, out_dir: str | os.PathLike[str], *, views: int = 40, seed: int = 0,
+                             blur_sigma_px: float = 0.8, noise_sd: float = 2.0, supersampling: int = 2,
+                             progress: Callable[[int, int], None] | None = None) -> dict[str, Path]:
+    """Render ``views`` synchronised views of the board into ``out_dir/<camera>/NNNN.png``.
+
+    Returns
+    -------
+    dict
+        Camera name -> its image folder.
+    """
+    images = render_board_views(rig, views=views, seed=seed, blur_sigma_px=blur_sigma_px,
+                                noise_sd=noise_sd, supersampling=supersampling, progress=progress)
+    folders = {}
+    for name, frames in images.items():
+        folder = Path(out_dir) / name
+        folder.mkdir(parents=True, exist_ok=True)
+        folders[name] = folder
+        for v, image in enumerate(frames):
+            cv2.imwrite(str(folder / f"{v:04d}.png"), image)
+    log.info("wrote the board recording into %s", out_dir)
     return folders

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import logging
 import os
+import shutil
 import time
 import uuid
 from dataclasses import dataclass, field
@@ -43,8 +44,13 @@ from lab.errors import ConfigError, SessionError
 from lab.rig import Rig
 from lab.session import Session
 from recon.camera import CameraSet, look_at, project
-from recon.motion import (BEHAVIOURS, SimulatedMotion, facing_cosine, missing_for_motion,
-                          simulate_motion)
+from recon.motion import (
+    BEHAVIOURS,
+    SimulatedMotion,
+    facing_cosine,
+    missing_for_motion,
+    simulate_motion,
+)
 from recon.session_io import write_calibration, write_ground_truth
 from recon.skeleton import Skeleton, load_rig_skeleton
 
@@ -150,8 +156,13 @@ def _labelled_frames(n_frames: int, count: int) -> np.ndarray:
 
 
 def simulate_session(rig: Rig, out: str | os.PathLike[str], settings: SimulationSettings, *,
-                     overwrite: bool = False) -> SimulationSummary:
+                     overwrite: bool = False, captured: bool = False) -> SimulationSummary:
     """Simulate a recording on a simulated rig and write it as a session file.
+
+    With ``captured``, ``out`` is a session recorded by ``lab capture`` from the same rig
+    (its simulated cameras filmed the animal of the same seed): its ``/sync`` and
+    ``/acquisition`` are kept and the simulation adds only the truth, detections and
+    labels, for the recorded number of triggers.
 
     Parameters
     ----------
@@ -176,7 +187,13 @@ def simulate_session(rig: Rig, out: str | os.PathLike[str], settings: Simulation
     if out.is_dir():
         raise SessionError(f"cannot write the session to '{out}': it is a folder; give a file name "
                            "such as session.h5")
-    if out.exists() and not overwrite:
+    if captured:
+        with Session.open(out) as recorded:
+            n_recorded = len(recorded.read_array("/sync/trigger_ns").data)
+        if n_recorded != settings.frames:
+            raise SessionError(f"'{out}' recorded {n_recorded} triggers but the simulation was asked for "
+                               f"{settings.frames} frames")
+    elif out.exists() and not overwrite:
         raise SessionError(f"session file '{out}' already exists; pass --overwrite to replace it")
     if not out.parent.is_dir():
         raise SessionError(f"cannot write '{out}': directory '{out.parent}' does not exist")
@@ -221,13 +238,17 @@ def simulate_session(rig: Rig, out: str | os.PathLike[str], settings: Simulation
     # --- then the file, atomically ---
     tmp = out.with_name(f".{out.name}.partial-{uuid.uuid4().hex[:8]}")
     try:
-        with Session.create(tmp, rig_toml=rig.toml_text) as session:
+        if captured:
+            shutil.copy2(out, tmp)
+        with (Session.open(tmp, "r+") if captured else Session.create(tmp, rig_toml=rig.toml_text)) as session:
             parameters = {"rig": rig.source, "frames": settings.frames, "seed": settings.seed,
-                          "labelled_frames": settings.labelled_frames}
+                          "labelled_frames": settings.labelled_frames, "captured": captured}
             with session.step("simulate", parameters) as step:
-                write_sync(session, trigger_ns, clock_map,
-                           attrs={"device": "sim", "rate_hz": rate, "pulse_width_us": rig.sync.pulse_width_us})
-                for cam in rig.cameras:
+                if not captured:
+                    write_sync(session, trigger_ns, clock_map,
+                               attrs={"device": "sim", "rate_hz": rate,
+                                      "pulse_width_us": rig.sync.pulse_width_us})
+                for cam in rig.cameras if not captured else ():
                     write_camera_frames(session, cam.name, records[cam.name], attrs={
                         "serial": cam.id or f"sim-{cam.name}", "model": cam.model or "simulated",
                         "width": cam.width, "height": cam.height, "pixel_format": cam.pixel_format,

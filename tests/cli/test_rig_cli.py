@@ -28,7 +28,8 @@ def test_check_sim_rig_prints_report(capsys: Capsys) -> None:
     assert "1280x1024" in out and "Mono8" in out and "2500" in out and "Line0" in out
     assert "sync: sim, port auto, 100 Hz (period 10000 us), pulse 1000 us" in flat
     assert "imu_tibia_L: tibia_L, 1000 Hz, +-2000 dps, +-16 g" in flat
-    assert "storage: ., video raw, queue 256 frames" in flat
+    assert "storage: ., video lzf, queue 256 frames" in flat
+    assert "devices" in out and "simulated camera (built in)" in out
     assert "calibration board: charuco 5x7 squares of 40 mm, markers 30 mm, DICT_4X4_50" in flat
     assert "animal: rat, 300 g, skeleton built-in 'acm-rodent'" in flat
     assert ("skeleton 'acm-rodent': 29 joints, 28 bones, 43 markers, 50 pose components; "
@@ -39,13 +40,22 @@ def test_check_sim_rig_prints_report(capsys: Capsys) -> None:
 
 
 def test_check_acm_rig(capsys: Capsys) -> None:
-    code = run(["rig", "check", str(REPO / "rigs" / "acm-table-2021.toml")])
+    code = run(["rig", "check", "--no-devices", str(REPO / "rigs" / "acm-table-2021.toml")])
     out, err = capsys.readouterr()
     assert code == 0, err
     flat = _flat(out)
     assert "rig 'acm-table-2021'" in flat and "pylon" in out and "acA1300-200um-cam1" in out
     assert "sync: teensy teensy36, port auto, 100 Hz" in flat
     assert "animal: rat, 72 g" in flat
+
+
+def test_check_lists_missing_devices(capsys: Capsys) -> None:
+    """Without the rig's Teensy (and cameras) attached, the device table says so and exits 6."""
+    code = run(["rig", "check", str(REPO / "rigs" / "acm-table-2021.toml")])
+    out, err = capsys.readouterr()
+    assert code == 6
+    assert "device(s) not found" in err and "sync" in err
+    assert "no Teensy found" in _flat(out) and "16C0:0483" in out
 
 
 def test_check_shows_resolved_skeleton_file(tmp_path: Path, capsys: Capsys) -> None:
