@@ -256,13 +256,18 @@ class FrameWriter:
     buffer_frames
         Frames held in memory per camera before they are written as one block.
     chunk_frames
-        Frames per HDF5 chunk of ``frames`` (default ``buffer_frames``).
+        Frames per HDF5 chunk of ``frames``. The default, one frame per chunk, is written
+        with ``write_direct_chunk`` (raw) or through the filter (``compression``).
     threaded
         Write from a background thread fed by a bounded queue; :meth:`append` then
         never blocks on the disk and a full queue drops the frame (counted in
         :attr:`dropped`). Otherwise :meth:`append` writes synchronously.
     queue_frames
         Capacity of that queue, frames (all cameras together).
+    camera_queue_frames
+        With ``threaded``: at most this many frames of one camera wait in the queue (a
+        bounded queue per camera, so one camera's burst cannot starve the others); the
+        default is ``queue_frames``.
     allow_drops
         With ``threaded``, whether :meth:`close` accepts dropped frames; if not it
         raises :class:`~lab.errors.DataLossError` (after closing the file).
@@ -293,6 +298,7 @@ class FrameWriter:
                  flush_interval_s: float = 1.0, buffer_frames: int = 32,
                  chunk_frames: int | None = None, threaded: bool = False,
                  queue_frames: int = 256, allow_drops: bool = False,
+                 camera_queue_frames: int | None = None,
                  camera_attrs: Mapping[str, Mapping[str, Any]] | None = None,
                  on_flush: Callable[[dict[str, int]], None] | None = None,
                  compression: str | None = None,
@@ -320,6 +326,7 @@ class FrameWriter:
         self._on_flush = on_flush
         self._buffers = {name: _CameraBuffer(s, buffer_frames) for name, s in shapes.items()}
         self._lock = threading.Lock()  # guards the h5py objects and buffers
+        self._count_lock = threading.Lock()  # guards the per-camera queue counts
         self._closed = False
         self._error: BaseException | None = None
         self.flush_count = 0
@@ -330,7 +337,7 @@ class FrameWriter:
         except OSError as exc:
             raise SessionError(f"cannot open session '{self.path}' for recording: {exc}") from exc
         try:
-            chunk = 1 if compression else (chunk_frames or buffer_frames)
+            chunk = 1 if compression or chunk_frames is None else chunk_frames
             self._ds = self._create_datasets(shapes, chunk, camera_attrs or {})
             self._streams = self._create_streams(streams or {})
             self._file.attrs["modified_utc"] = utc_now()
@@ -340,10 +347,13 @@ class FrameWriter:
             self._file.close()
             raise
         self._last_flush = time.monotonic()
+        self._flush_cost = 0.0  # duration of the last flush, s: the next one starts that much earlier
         self._queue: queue.Queue[Any] | None = None
         self._thread: threading.Thread | None = None
         if threaded:
             self._queue = queue.Queue(maxsize=queue_frames)
+            self._camera_limit = int(camera_queue_frames or queue_frames)
+            self._queued = dict.fromkeys(shapes, 0)  # frames of each camera in the queue
             self._thread = threading.Thread(target=self._run, name="frame-writer", daemon=True)
             self._thread.start()
         log.info("recording %d camera(s) into %s (SWMR, %s)", len(shapes), self.path,
@@ -476,9 +486,18 @@ class FrameWriter:
                 self._put(camera, image, meta)
                 self._maybe_flush()
             return
+        with self._count_lock:
+            room = self._queued[camera] < self._camera_limit
+            if room:
+                self._queued[camera] += 1
         try:
+            if not room:
+                raise queue.Full
             self._queue.put_nowait((camera, image.copy() if copy else image, meta))
         except queue.Full:
+            if room:
+                with self._count_lock:
+                    self._queued[camera] -= 1
             buf.dropped += 1
             if buf.dropped == 1 or buf.dropped % 100 == 0:
                 log.warning("writer queue full: dropped frame %d of camera %s (%d dropped)",
@@ -587,18 +606,29 @@ class FrameWriter:
             return
         start, stop = buf.written, buf.written + buf.n
         ds = self._ds[camera]
-        ds["frames"].resize(stop, axis=0)
-        ds["frames"][start:stop] = buf.images[:buf.n]
+        frames = ds["frames"]
+        frames.resize(stop, axis=0)
+        if frames.chunks[0] == 1 and frames.compression is None:
+            # one raw chunk per frame, handed to HDF5 as is: ~10x faster than a slab write
+            for i in range(buf.n):
+                frames.id.write_direct_chunk((start + i, 0, 0), buf.images[i])
+        else:
+            frames[start:stop] = buf.images[:buf.n]
         for name in _META:
             ds[name].resize(stop, axis=0)
             ds[name][start:stop] = buf.meta[name][:buf.n]
         buf.written, buf.n = stop, 0
 
+    def _flush_due_in(self) -> float:
+        """Seconds until the next flush must start so that it completes within the interval."""
+        return self.flush_interval_s - self._flush_cost - (time.monotonic() - self._last_flush)
+
     def _maybe_flush(self) -> None:
-        if time.monotonic() - self._last_flush >= self.flush_interval_s:
+        if self._flush_due_in() <= 0:
             self._flush()
 
     def _flush(self) -> None:
+        started = time.monotonic()
         for camera in self._buffers:
             self._write(camera)
         for datasets in self._ds.values():
@@ -608,6 +638,9 @@ class FrameWriter:
             stream.write()
         self._file.flush()
         self._last_flush = time.monotonic()
+        # a slow flush (much to write, a busy disk) starts the next one earlier, at most by
+        # half the interval
+        self._flush_cost = min(self._last_flush - started, 0.5 * self.flush_interval_s)
         self.flush_count += 1
         if self._on_flush is not None:
             self._on_flush(self.written)
@@ -616,7 +649,7 @@ class FrameWriter:
         assert self._queue is not None
         try:
             while True:
-                timeout = max(0.0, self.flush_interval_s - (time.monotonic() - self._last_flush))
+                timeout = max(0.0, self._flush_due_in())
                 try:
                     item = self._queue.get(timeout=timeout)
                 except queue.Empty:
@@ -625,6 +658,8 @@ class FrameWriter:
                     return
                 with self._lock:
                     if item is not None:
+                        with self._count_lock:
+                            self._queued[item[0]] -= 1
                         self._put(*item)
                     self._maybe_flush()
         except BaseException as exc:  # noqa: BLE001 - reported by append/close

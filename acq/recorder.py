@@ -196,7 +196,8 @@ def record(session_path: str | Path, cameras: Mapping[str, Camera],
            compression: str | None = None, camera_attrs: Mapping[str, Mapping[str, Any]] | None = None,
            stop: threading.Event | None = None,
            on_status: Callable[[CaptureStatus], None] | None = None,
-           status_interval_s: float = 0.5) -> RawCapture:
+           status_interval_s: float = 0.5,
+           on_flush: Callable[[dict[str, int]], None] | None = None) -> RawCapture:
     """Record ``duration_s`` of triggered frames into an existing session file.
 
     Parameters
@@ -225,6 +226,9 @@ def record(session_path: str | Path, cameras: Mapping[str, Camera],
         until then is kept and reconciled.
     on_status
         Called with a :class:`CaptureStatus` every ``status_interval_s``.
+    on_flush
+        Passed to the writer: called (in its thread) after each flush with the frames in the
+        file per camera (benchmarks measure the latency to durable storage with it).
 
     Returns
     -------
@@ -252,9 +256,14 @@ def record(session_path: str | Path, cameras: Mapping[str, Camera],
         raise
 
     shapes = {name: (s.height, s.width) for name, s in settings.items()}
-    writer = FrameWriter(session_path, shapes, flush_interval_s=flush_interval_s, threaded=True,
-                         queue_frames=queue_frames * len(cameras), allow_drops=True,
-                         camera_attrs=camera_attrs, compression=compression, streams=STREAMS)
+    try:
+        writer = FrameWriter(session_path, shapes, flush_interval_s=flush_interval_s, threaded=True,
+                             queue_frames=queue_frames * len(cameras), camera_queue_frames=queue_frames,
+                             allow_drops=True, camera_attrs=camera_attrs, compression=compression,
+                             streams=STREAMS, on_flush=on_flush)
+    except BaseException:
+        _stop_cameras(cameras)
+        raise
     grabbers = {name: CameraGrabber(cam, writer, threading.Event()) for name, cam in cameras.items()}
     for g in grabbers.values():
         g.start()

@@ -28,7 +28,7 @@ from acq.recorder import TriggerMaster
 from acq.sim import SimClock
 from acq.sim_live import CameraFaults, LiveSimCamera, SimTeensyPort, SimTriggerLine
 from acq.sim_scene import FlatScene, Scene
-from acq.teensy_link import TeensyLink, find_teensy_ports
+from acq.teensy_link import TeensyLink, find_teensy_ports, list_teensy_usb
 from lab.errors import ConfigError, HardwareError
 from lab.rig import Rig
 
@@ -46,7 +46,7 @@ def camera_settings(rig: Rig) -> dict[str, CameraSettings]:
 
 
 def sim_scenes(rig: Rig, kind: SceneKind, *, frames: int, seed: int = 0,
-               board_views: int = 12, board_hold_frames: int = 50) -> dict[str, Scene]:
+               board_views: int = 14, board_hold_frames: int = 50) -> dict[str, Scene]:
     """The scene of every simulated camera of ``rig``.
 
     Parameters
@@ -276,7 +276,11 @@ def probe_devices(rig: Rig, *, port: str | None = None) -> list[dict[str, Any]]:
             row.update(id=where, found=True, detail=f"protocol {reply.protocol_version}, firmware "
                        f"{reply.firmware_version}, board {reply.board}")
     except Exception as exc:  # noqa: BLE001
-        row.update(found=False, detail=getattr(exc, "message", str(exc)))
+        detail = getattr(exc, "message", str(exc))
+        usb = list_teensy_usb() if rig.sync.device == "teensy" else []
+        if usb:
+            detail += "; on the USB bus: " + "; ".join(usb)
+        row.update(found=False, detail=detail)
     rows.append(row)
     for imu in rig.imus:
         rows.append({"device": imu.name, "kind": "imu (MPU-9250)", "id": f"cs pin {imu.spi_cs_pin}",

@@ -43,6 +43,35 @@ def find_teensy_ports() -> list[str]:
     return sorted(found)
 
 
+#: PJRC product ids: what a Teensy enumerates as in each mode.
+TEENSY_MODES = {0x0483: "USB serial (kinelab firmware)", 0x0486: "raw HID",
+                0x0478: "bootloader (HalfKay: being flashed, or no firmware)"}
+
+
+def list_teensy_usb() -> list[str]:
+    """Every Teensy on the USB bus in any mode, via pyusb (descriptors only, nothing sent).
+
+    A board in bootloader or HID mode has no serial port, so :func:`find_teensy_ports` misses
+    it; this says that it is there and in which mode (``lab rig check`` shows it).
+
+    Returns
+    -------
+    list of str
+        One description per board (bus, address, mode); empty when pyusb has no USB backend.
+    """
+    try:
+        import usb.core  # pyusb
+    except ImportError:
+        return []
+    try:
+        devices = list(usb.core.find(find_all=True, idVendor=TEENSY_VID))
+    except Exception as exc:  # noqa: BLE001 - usb.core.NoBackendError: no libusb
+        logger.info("pyusb cannot list USB devices: %s", exc)
+        return []
+    return [f"bus {d.bus} address {d.address}: 16C0:{d.idProduct:04X} "
+            f"{TEENSY_MODES.get(d.idProduct, 'unknown mode')}" for d in devices]
+
+
 @dataclass
 class Reconciliation:
     """End-of-run comparison of the device's STATUS with what the host received.

@@ -74,6 +74,10 @@ def run(
     images: Annotated[Optional[list[str]], typer.Option("--images", metavar="CAMERA=FOLDER", show_default=False,
                                                         help="A camera's calibration images, sorted by name.")
                       ] = None,
+    recording: Annotated[Optional[Path], typer.Option("--recording", show_default=False,
+                                                      help="A session recorded with `lab capture --board`: "
+                                                           "its stored frames are every camera's recording.")
+                         ] = None,
     detections: Annotated[Optional[str], typer.Option("--detections", show_default=False,
                                                       help="Reuse a stored board-detection run instead.")] = None,
     step: Annotated[int, typer.Option("--step", min=1, help="Use every K-th frame.")] = 1,
@@ -109,6 +113,9 @@ def run(
         if camera in sources:
             raise typer.BadParameter(f"camera {camera!r} has both --video and --images", param_hint="--images")
         sources[camera] = path
+    if recording is not None and (sources or detections is not None):
+        raise typer.BadParameter("give --recording alone (not with --video, --images or --detections)",
+                                 param_hint="--recording")
     if sources and detections is not None:
         raise typer.BadParameter("give recordings or --detections, not both", param_hint="--detections")
     err = consoles.stderr()
@@ -120,6 +127,7 @@ def run(
             bar.update(task, description=f"detecting the board: {camera}", completed=done, total=total)
 
         summary = calibrate_session(session, sources=sources or None, detection_run=detections, step=step,
+                                    recording=recording,
                                     floor_view=floor_view or None, name=name, overwrite=overwrite, report_dir=report_dir,
                                     processes=processes, options=options, progress=progress,
                                     on_preflight=_print_preflight)

@@ -41,7 +41,8 @@ CalibrationProgress = Callable[[str, int, int], None]
 # ------------------------------------------------------------------------------ recordings
 @dataclass(frozen=True)
 class FrameSource:
-    """One camera's calibration recording: a video file or a folder of images (sorted by name).
+    """One camera's calibration recording: a video file, a folder of images (sorted by name),
+    or the raw frames a ``lab capture --board`` session stored.
 
     Attributes
     ----------
@@ -50,12 +51,34 @@ class FrameSource:
     frame_count
         Number of frames.
     images
-        The image files of a folder (empty for a video).
+        The image files of a folder (empty otherwise).
+    dataset
+        For a recorded session: the frames dataset (``/acquisition/cameras/<cam>/frames``).
     """
 
     path: Path
     frame_count: int
     images: tuple[Path, ...] = ()
+    dataset: str = ""
+
+    @classmethod
+    def from_recording(cls, path: str | os.PathLike[str], camera: str) -> FrameSource:
+        """The frames camera ``camera`` stored in the recorded session ``path``."""
+        import h5py
+
+        path = Path(path)
+        where = f"/acquisition/cameras/{camera}/frames"
+        try:
+            with h5py.File(path, "r") as file:
+                if where not in file:
+                    raise InputDataError(f"camera {camera!r}: recording '{path}' has no {where} (record it "
+                                         "with `lab capture --board`)")
+                count = int(file[where].shape[0])
+        except OSError as exc:
+            raise InputDataError(f"camera {camera!r}: cannot read recording '{path}': {exc}") from exc
+        if count == 0:
+            raise InputDataError(f"camera {camera!r}: recording '{path}' stored no frames")
+        return cls(path, count, dataset=where)
 
     @classmethod
     def open(cls, path: str | os.PathLike[str], camera: str) -> FrameSource:
@@ -84,6 +107,14 @@ class FrameSource:
 
     def frames(self, step: int) -> Iterator[np.ndarray]:
         """Every ``step``-th frame as a greyscale uint8 image."""
+        if self.dataset:
+            import h5py
+
+            with h5py.File(self.path, "r") as file:
+                frames = file[self.dataset]
+                for index in range(0, frames.shape[0], step):
+                    yield frames[index]
+            return
         if self.images:
             for image_path in self.images[::step]:
                 image = cv2.imread(str(image_path), cv2.IMREAD_GRAYSCALE)
@@ -198,6 +229,7 @@ def calibrate_session(session_path: str | os.PathLike[str], *,
                       sources: Mapping[str, str | os.PathLike[str]] | None = None,
                       detection_run: str | None = None, step: int = 1,
                       floor_view: int | Sequence[int] | None = None,
+                      recording: str | os.PathLike[str] | None = None,
                       name: str = "board", overwrite: bool = False, report_dir: str | os.PathLike[str] | None = None,
                       processes: int | None = None, options: CalibrationOptions | None = None,
                       progress: CalibrationProgress | None = None,
@@ -213,6 +245,9 @@ def calibrate_session(session_path: str | os.PathLike[str], *,
         ``detection_run`` (default: the latest board-detection run) is used.
     step
         Use every ``step``-th frame.
+    recording
+        A session recorded with ``lab capture --board``: every camera's stored frames are the
+        recordings (instead of ``sources``).
     floor_view
         Index of the view (after ``step``) in which the board lies flat on the arena floor: its
         centre becomes the arena origin, its x axis the arena x, z points up; or several such
@@ -238,6 +273,10 @@ def calibrate_session(session_path: str | os.PathLike[str], *,
             raise RunExistsError(f"session '{path}' already has a calibration run '{name}'; pass --overwrite "
                                  "to replace it or --name for another")
     floor_views = [] if floor_view is None else [floor_view] if isinstance(floor_view, int) else list(floor_view)
+    if recording is not None:
+        if sources:
+            raise InputDataError("give recordings per camera or a recorded session, not both")
+        sources = {c.name: FrameSource.from_recording(recording, c.name) for c in rig.cameras}
     if sources:
         opened = open_sources(rig, sources)
         _check_floor_views(floor_views, len(range(0, opened[rig.cameras[0].name].frame_count, max(step, 1))))

@@ -101,7 +101,8 @@ def _compression(rig: Rig) -> str | None:
 
 def capture_session(rig: Rig, out: str | Path, options: CaptureOptions, *,
                     stop: threading.Event | None = None,
-                    on_status: Callable[[CaptureStatus], None] | None = None) -> CaptureSummary:
+                    on_status: Callable[[CaptureStatus], None] | None = None,
+                    on_flush: Callable[[dict[str, int]], None] | None = None) -> CaptureSummary:
     """Record from the rig into a new session file ``out`` (see the module docstring).
 
     Raises
@@ -154,7 +155,8 @@ def capture_session(rig: Rig, out: str | Path, options: CaptureOptions, *,
         raw = record(out, cameras, camera_settings(rig), opened.master, rate_hz=rate,
                      pulse_width_us=round(rig.sync.pulse_width_us), duration_s=options.duration_s,
                      queue_frames=rig.storage.queue_frames, flush_interval_s=rig.storage.flush_interval_s,
-                     compression=compression, camera_attrs=attrs, stop=stop, on_status=on_status)
+                     compression=compression, camera_attrs=attrs, stop=stop, on_status=on_status,
+                     on_flush=on_flush)
     except LabError:
         _log_failure(out, parameters, started)
         raise
@@ -166,6 +168,9 @@ def capture_session(rig: Rig, out: str | Path, options: CaptureOptions, *,
         "pulse_width_us": rig.sync.pulse_width_us})
     status = "interrupted" if analysis.interrupted else ("ok" if analysis.ok else "failed")
     with Session.open(out, "r+") as session:
+        session.write_attrs("/acquisition", {
+            "purpose": "calibration" if options.scene == "board" else "recording",
+            "frame_rate_hz": rate, "duration_s": options.duration_s, "frames_requested": raw.n_frames})
         session.log_step("capture", parameters, started, utc_now(),
                          outputs=["/acquisition", "/sync"], status=status)
     return CaptureSummary(out, raw, analysis, opened.master.description, disk)

@@ -276,6 +276,62 @@ def test_unplugged_teensy_keeps_a_readable_session(tmp_path: Path, firmware_sim:
         assert s.has("/acquisition/reconciliation")
 
 
+def test_lost_and_corrupted_teensy_packets_are_counted_exactly(tmp_path: Path, firmware_sim: Path) -> None:
+    """The firmware simulator drops every 50th TRIGGER packet and corrupts every 97th frame on
+    the wire: the reconciliation counts both exactly, the frames are still matched to their
+    triggers (the missing edges come from the exact schedule), and the exit code says so."""
+    sim = subprocess.Popen([str(firmware_sim), "--drop-every", "50", "--corrupt-every", "97",
+                            "--imu-multiple", "10"], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        assert sim.stdout is not None
+        port = sim.stdout.readline().strip()
+        rig = parse_rig(rig_text(), source="rig.toml")
+        out = tmp_path / "s.h5"
+        summary = capture_session(rig, out, CaptureOptions(duration_s=2.0, check_disk=False, port=port))
+    finally:
+        os.kill(sim.pid, signal.SIGTERM)
+        sim.wait(timeout=5)
+        if sim.stdout is not None:
+            sim.stdout.close()
+    rec = summary.analysis.reconciliation
+    teensy = summary.raw.teensy
+    corrupted = teensy.decode_errors
+    assert corrupted > 0 and any("corrupted" in e for e in summary.analysis.errors)
+    # every packet sent is either received, dropped by the device (every 50th trigger) or corrupted
+    sent = rec.triggers_sent + rec.imu_packets_expected
+    assert rec.triggers_sent == 200
+    missing = sent - (rec.triggers_received + rec.imu_packets_received + 200 // 50)
+    assert missing in (corrupted, corrupted - 1)  # - 1: the corrupted frame was a STATUS reply
+    assert rec.triggers_lost >= 200 // 50
+    for line in rec.cameras:
+        assert line.dropped == 0 and line.unmatched == 0  # frames matched through the schedule
+    with Session.open(out) as s:
+        received = s.read_array("/sync/trigger_received").data
+        assert (~received).sum() == rec.triggers_lost
+        assert not received[49] and not received[99]  # the device's 50th, 100th, ... TRIGGER
+
+
+def test_stalled_teensy_is_a_clear_error(tmp_path: Path, firmware_sim: Path) -> None:
+    sim = subprocess.Popen([str(firmware_sim), "--stall-after", "100"], stdout=subprocess.PIPE,
+                           stderr=subprocess.DEVNULL, text=True)
+    try:
+        assert sim.stdout is not None
+        port = sim.stdout.readline().strip()
+        rig = parse_rig(rig_text(), source="rig.toml")
+        out = tmp_path / "s.h5"
+        summary = capture_session(rig, out, CaptureOptions(duration_s=3.0, check_disk=False, port=port))
+    finally:
+        os.kill(sim.pid, signal.SIGTERM)
+        sim.wait(timeout=5)
+        if sim.stdout is not None:
+            sim.stdout.close()
+    assert any("stalled" in e for e in summary.analysis.errors), summary.analysis.errors
+    assert summary.analysis.reconciliation.triggers_received == 100
+    with Session.open(out) as s:
+        assert s.provenance()[-1]["status"] == "failed"
+        assert len(s.read_array("/acquisition/teensy/trigger/edge_us").data) == 100
+
+
 def test_ctrl_c_stops_cleanly_and_reconciles(tmp_path: Path) -> None:
     rig = write_rig(tmp_path)
     out = tmp_path / "s.h5"
@@ -371,3 +427,54 @@ def test_reconciliation_table_is_json_in_the_session(tmp_path: Path) -> None:
     rows = json.loads(attrs["rows_json"])
     assert list(attrs["columns"])[:3] == ["source", "expected", "received"]
     assert [r[0] for r in rows] == ["cam0", "cam1", "triggers", "imu", "fsync"]
+
+
+def test_list_teensy_usb_names_the_mode(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A board in bootloader mode has no serial port; the USB listing still finds it (pyusb)."""
+    usb_core = pytest.importorskip("usb.core", reason="pyusb is needed")
+    from types import SimpleNamespace
+
+    from acq import teensy_link
+
+    boards = [SimpleNamespace(bus=1, address=7, idProduct=0x0478), SimpleNamespace(bus=2, address=3, idProduct=0x0483)]
+    calls = []
+
+    def find(**kwargs: object) -> list[SimpleNamespace]:
+        calls.append(kwargs)
+        return boards
+
+    monkeypatch.setattr(usb_core, "find", find)
+    listed = teensy_link.list_teensy_usb()
+    assert calls == [{"find_all": True, "idVendor": 0x16C0}]
+    assert listed[0].startswith("bus 1 address 7: 16C0:0478 bootloader")
+    assert "USB serial" in listed[1]
+
+
+def test_board_recording_calibrates_the_rig(tmp_path: Path) -> None:
+    """`lab capture --board` then `lab calibrate run --recording`: the cameras come out where
+    the simulated ones are."""
+    from lab.workflows.board_recording import FLOOR_VIEWS
+    from lab.workflows.simulation import cameras_from_rig
+    from recon.session_io import read_calibration
+
+    text = rig_text(size=(640, 512), video="raw").replace("frame_rate_hz = 100.0", "frame_rate_hz = 200.0")
+    text = text.replace("square_mm = 40", "square_mm = 80").replace("marker_mm = 30", "marker_mm = 60")
+    rig_path = tmp_path / "rig.toml"
+    rig_path.write_text(text)
+    views, hold = 14, 50  # acq.rig_devices.sim_scenes defaults for --board: 14 views held 50 triggers
+    calib = tmp_path / "calib.h5"
+    assert run(["-q", "capture", "--rig", str(rig_path), "--board", "--duration", str(views * hold / 200),
+                "--out", str(calib), "--python-sim", "--no-disk-check", "--seed", "3"]) == 0
+    with Session.open(calib) as s:
+        assert s.read_attrs("/acquisition")["purpose"] == "calibration"
+    session = tmp_path / "s.h5"
+    Session.create(session, rig_toml=text).close()
+    floor = [part for v in FLOOR_VIEWS for part in ("--floor-view", str(v))]
+    assert run(["-q", "calibrate", "run", str(session), "--recording", str(calib), "--step", str(hold),
+                "--processes", "1", *floor]) == 0
+    with Session.open(session) as s:
+        solved = read_calibration(s, "board")
+    truth = cameras_from_rig(parse_rig(text, source="rig.toml"))
+    for cam, true in zip(solved, truth, strict=True):
+        assert cam.fx == pytest.approx(true.fx, rel=0.01)
+        assert np.linalg.norm(cam.centre_mm - true.centre_mm) < 10.0

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from acq.disk_check import check_disk, measure_write_rate
-from acq.frame_writer import FrameWriter, complete_frames, recover_recording
+from acq.frame_writer import FrameWriter, StreamSpec, complete_frames, recover_recording
 from lab.errors import DataLossError, HardwareError, InputDataError, SessionError
 from lab.session import Session
 
@@ -236,6 +236,39 @@ def test_full_queue_counts_drops_and_close_reports_them(session_path: Path) -> N
         group = file["/acquisition/cameras/cam0"]
         assert group.attrs["writer_dropped_frames"] == writer.dropped["cam0"]
         assert complete_frames(group) == writer.written["cam0"]
+
+
+def test_per_camera_queue_bound_protects_the_other_cameras(session_path: Path) -> None:
+    """A camera that floods the queue loses its own frames, never another camera's."""
+    writer = FrameWriter(session_path, {"cam0": SHAPE, "cam1": SHAPE}, threaded=True, queue_frames=100,
+                         camera_queue_frames=5, buffer_frames=1)
+    with writer._lock:  # hold the writer thread so that nothing leaves the queue meanwhile
+        for n in range(50):
+            writer.append("cam0", pattern(n), n + 1, n, n)
+        for n in range(5):
+            writer.append("cam1", pattern(n), n + 1, n, n)
+    with pytest.raises(DataLossError):
+        writer.close()
+    assert writer.dropped == {"cam0": 45, "cam1": 0}
+    assert writer.written == {"cam0": 5, "cam1": 5}
+
+
+def test_streams_are_written_with_the_frames_and_survive_recovery(session_path: Path) -> None:
+    streams = {"/acquisition/teensy/trigger/edge_us": StreamSpec(np.int64, (), ("trigger",), "us"),
+               "/acquisition/teensy/imu/raw": StreamSpec(np.uint8, (14,), ("sample", "byte"), "1")}
+    with FrameWriter(session_path, {"cam0": SHAPE}, streams=streams) as writer:
+        writer.append_rows("/acquisition/teensy/trigger/edge_us", np.arange(3) * 10_000)
+        writer.append_rows("/acquisition/teensy/trigger/edge_us", [30_000])
+        writer.append_rows("/acquisition/teensy/imu/raw", np.ones((2, 14)))
+        with pytest.raises(InputDataError, match="shape"):
+            writer.append_rows("/acquisition/teensy/imu/raw", np.ones((2, 13)))
+        with pytest.raises(InputDataError, match="unknown stream"):
+            writer.append_rows("/acquisition/nope", [1])
+    with Session.open(session_path) as s:
+        edges = s.read_array("/acquisition/teensy/trigger/edge_us")
+        np.testing.assert_array_equal(edges.data, [0, 10_000, 20_000, 30_000])
+        assert edges.units == "us" and edges.dims == ("trigger",)
+        assert s.read_array("/acquisition/teensy/imu/raw").data.shape == (2, 14)
 
 
 # ---------------------------------------------------------------------- (e) disk check
