@@ -640,7 +640,8 @@ class FrameWriter:
         self._last_flush = time.monotonic()
         # a slow flush (much to write, a busy disk) starts the next one earlier, at most by
         # half the interval
-        self._flush_cost = min(self._last_flush - started, 0.5 * self.flush_interval_s)
+        self._flush_cost = min(max(self._last_flush - started, 0.8 * self._flush_cost),
+                               0.5 * self.flush_interval_s)  # a slowly decaying maximum
         self.flush_count += 1
         if self._on_flush is not None:
             self._on_flush(self.written)

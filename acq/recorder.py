@@ -257,7 +257,9 @@ def record(session_path: str | Path, cameras: Mapping[str, Camera],
 
     shapes = {name: (s.height, s.width) for name, s in settings.items()}
     try:
+        # small write blocks: a flush then has little left to write and ends in time
         writer = FrameWriter(session_path, shapes, flush_interval_s=flush_interval_s, threaded=True,
+                             buffer_frames=8,
                              queue_frames=queue_frames * len(cameras), camera_queue_frames=queue_frames,
                              allow_drops=True, camera_attrs=camera_attrs, compression=compression,
                              streams=STREAMS, on_flush=on_flush)

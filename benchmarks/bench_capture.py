@@ -88,7 +88,7 @@ def writers(frames: int, repeats: int, folder: Path) -> None:
     scene = sim_scenes(load_rig(RIG), "animal", frames=frames)["cam0"]
     images = [scene.render(k) for k in range(frames)]
     print(f"FrameWriter, {frames} rendered 1280x1024 Mono8 frames, one camera, median of {repeats}")
-    for compression in (None, "lzf"):
+    for label, compression, chunk in (("raw", None, None), ("raw-slab32", None, 32), ("lzf", "lzf", None)):
         for threaded in (False, True):
             rates = []
             for _ in range(repeats):
@@ -96,13 +96,13 @@ def writers(frames: int, repeats: int, folder: Path) -> None:
                 Session.create(path, overwrite=True).close()
                 t = time.perf_counter()
                 with FrameWriter(path, {"cam0": (1024, 1280)}, threaded=threaded, queue_frames=frames,
-                                 compression=compression) as writer:
+                                 compression=compression, chunk_frames=chunk) as writer:
                     for k, image in enumerate(images):
                         writer.append("cam0", image, k + 1, k, k)
                 rates.append(frames / (time.perf_counter() - t))
                 size = path.stat().st_size
                 path.unlink()
-            print(f"  {compression or 'raw':4s} {'threaded' if threaded else 'synchronous':11s} "
+            print(f"  {label:10s} {'threaded' if threaded else 'synchronous':11s} "
                   f"{statistics.median(rates):7.0f} frames/s  (runs {', '.join(f'{r:.0f}' for r in rates)}; "
                   f"file {size / 1e6:.0f} MB, ratio {frames * 1280 * 1024 / size:.1f})")
 
