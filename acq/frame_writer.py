@@ -215,11 +215,13 @@ class _Stream:
     def __init__(self, ds: h5py.Dataset) -> None:
         self.ds = ds
         self.pending: list[np.ndarray] = []
+        self.lock = threading.Lock()
 
     def write(self) -> None:
-        if self.pending:
-            rows = np.concatenate(self.pending)
-            self.pending = []
+        with self.lock:
+            pending, self.pending = self.pending, []
+        if pending:
+            rows = np.concatenate(pending)
             start = self.ds.shape[0]
             self.ds.resize(start + len(rows), axis=0)
             self.ds[start:] = rows
@@ -522,7 +524,7 @@ class FrameWriter:
         if rows.shape[1:] != target.ds.shape[1:]:
             raise InputDataError(f"rows for {stream} must have shape (n, *{target.ds.shape[1:]}), "
                                  f"got {rows.shape}")
-        with self._lock:
+        with target.lock:  # not the writer's lock: the serial reader must never wait on the disk
             target.pending.append(rows)
 
     def flush(self) -> None:

@@ -37,7 +37,7 @@ from acq.camera import Camera, CameraSettings
 from acq.frame_writer import FrameWriter, StreamSpec
 from acq.sim_live import SimTriggerLine
 from lab.axes import BYTE, SAMPLE, TRIGGER
-from lab.errors import LabError
+from lab.errors import DataLossError, LabError
 
 log = logging.getLogger(__name__)
 
@@ -163,8 +163,8 @@ class RawCapture:
         Stopped early by the stop event (Ctrl-C).
     n_frames
         Frames requested.
-    started_utc, wall_s
-        When the recording started, and how long it ran.
+    wall_s
+        How long the recording ran, s (from START to the writer's close).
     """
 
     cameras: dict[str, dict[str, np.ndarray]]
@@ -315,21 +315,25 @@ def record(session_path: str | Path, cameras: Mapping[str, Camera],
             # fixed lag, so that the cameras never expose a trigger the master has not sent
             master.line.arm(start_sent + 2_000_000 + _SIM_LINE_LAG_NS, period_ns, n_frames)
         done_at: float | None = None
+        last_disk_check = 0.0
         while True:
             consume(link.read_packets(0.05))
             now = time.monotonic()
             failed = [g for g in grabbers.values() if g.error is not None]
             if failed:
                 for g in failed:
-                    errors.append(f"camera {g.camera.name}: {g.error}")
+                    what = "writer" if isinstance(g.error, DataLossError) else f"camera {g.camera.name}"
+                    errors.append(f"{what}: {getattr(g.error, 'message', g.error)}")
                 break
             if stop.is_set():
                 break
-            free = shutil.disk_usage(folder).free
-            if free < reserve_bytes:
-                errors.append(f"disk of '{folder}' is nearly full ({free / 1e6:.0f} MB free, "
-                              f"{reserve_bytes / 1e6:.0f} MB kept in reserve): recording stopped")
-                break
+            if now - last_disk_check >= 0.25:  # statvfs four times a second, not per packet
+                last_disk_check = now
+                free = shutil.disk_usage(folder).free
+                if free < reserve_bytes:
+                    errors.append(f"disk of '{folder}' is nearly full ({free / 1e6:.0f} MB free, "
+                                  f"{reserve_bytes / 1e6:.0f} MB kept in reserve): recording stopped")
+                    break
             if done_at is None and not link.run_active():  # every trigger is due
                 done_at = now
             # let the cameras deliver the last frames: two periods plus scheduling slack
@@ -360,16 +364,26 @@ def record(session_path: str | Path, cameras: Mapping[str, Camera],
             errors.append(f"trigger master: {exc.message}")
         except Exception as exc:  # noqa: BLE001 - the port vanished: keep what was recorded
             errors.append(f"trigger master: {exc}")
-        if master.line is not None:
-            if status is None:  # the master failed: no pulses after those already due
-                master.line.stop()
-            time.sleep(min(1.0, _SIM_LINE_LAG_NS / 1e9 + 3.0 / rate_hz))  # the last frames
+        if master.line is not None and status is None:
+            master.line.stop()  # the master failed: no pulses after those already due
+        # frames of the last triggers may still be on their way (transfer, the simulated
+        # wire's lag): wait until every camera has one per trigger sent, or a deadline
+        expected = status.triggers_sent if status is not None else len(triggers)
+        deadline = time.monotonic() + max(0.3, _SIM_LINE_LAG_NS / 1e9 + 5.0 / rate_hz)
+        while time.monotonic() < deadline and any(
+                g.received < expected and g.error is None and g.is_alive() for g in grabbers.values()):
+            time.sleep(0.005)
         for g in grabbers.values():
             g.stop_event.set()
         for g in grabbers.values():
             g.join(timeout=5.0)
+            if g.is_alive():
+                errors.append(f"camera {g.camera.name}: its grab thread did not stop within 5 s")
         _stop_cameras(cameras)
-        writer.close()
+        try:
+            writer.close()
+        except LabError as exc:  # e.g. the disk filled up: keep what was recorded and say so
+            errors.append(f"writer: {exc.message}")
     wall = time.monotonic() - started
     cams = {name: {"frame_id": np.asarray(g.frame_id, dtype=np.int64),
                    "camera_ns": np.asarray(g.camera_ns, dtype=np.int64),

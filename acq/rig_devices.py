@@ -152,8 +152,14 @@ class OpenedMaster:
 
 
 def _start_firmware_sim(args: list[str]) -> tuple[subprocess.Popen[str], str]:
-    proc = subprocess.Popen([str(FIRMWARE_SIM), *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.DEVNULL, text=True)
+    try:
+        # its own session: a terminal's Ctrl-C goes to the whole foreground process group, and
+        # the simulator must outlive it until lab has sent STOP and read the STATUS
+        proc = subprocess.Popen([str(FIRMWARE_SIM), *args], stdout=subprocess.PIPE,
+                                stderr=subprocess.DEVNULL, text=True, start_new_session=True)
+    except OSError as exc:
+        raise HardwareError(f"cannot start the firmware simulator {FIRMWARE_SIM}: {exc}; rebuild it with "
+                            "`make -C firmware sim` or record with --python-sim") from exc
     assert proc.stdout is not None
     port = proc.stdout.readline().strip()
     if not port.startswith("/dev/"):

@@ -303,7 +303,9 @@ class TeensyLink:
                 out.append(packet)
             now = time.monotonic()
             for packet in out:
-                self._check_error(packet)
+                if isinstance(packet, tp.Error):  # keep the rest of the batch for the caller
+                    self._pending = [p for p in out if p is not packet] + self._pending
+                    self._check_error(packet)
             self._check_stall(now)
             if out and not self._serial.in_waiting:
                 return out

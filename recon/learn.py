@@ -77,6 +77,18 @@ class LearningOptions:
     pose_iterations, joint_iterations, restart_iterations
         Iteration caps of the Levenberg-Marquardt stages (poses alone, everything, and each
         fresh start of the poses on the learned skeleton).
+    cycles
+        Rounds of (fresh starts of every frame's pose, L-BFGS-B polish); the second round
+        frees frames that the first polish left in a poor local minimum (table_2: RMS error
+        3.741 -> 3.726 px, median 2.008 -> 1.998 px; a third and fourth round gain < 0.003 px).
+    loss
+        "mse" (the specification's and the reference's objective: mean squared reprojection
+        error) or "soft_l1": the final polish minimises the mean of
+        ``2 f^2 (sqrt(1 + r^2 / f^2) - 1)`` with ``f = loss_scale_px``, quadratic for
+        residuals well below ``f`` and linear beyond, so a few mislabelled points pull less
+        on the skeleton. Not the reference's objective: say so when comparing.
+    loss_scale_px
+        ``f`` of "soft_l1", px.
     """
 
     ftol: float = 2.0 ** -23
@@ -90,6 +102,9 @@ class LearningOptions:
     pose_iterations: int = 30
     joint_iterations: int = 100
     restart_iterations: int = 30
+    cycles: int = 2
+    loss: str = "mse"
+    loss_scale_px: float = 10.0
 
 
 @dataclass(frozen=True)
@@ -240,11 +255,13 @@ def _bounds(layout: _Layout, skeleton: Skeleton, length_bounds: np.ndarray,
 
 
 class _Objective:
-    """Mean squared reprojection error of the normalised vector and its exact autograd gradient."""
+    """Mean squared reprojection error (or its soft-L1 version) of the normalised vector and its
+    exact autograd gradient."""
 
-    def __init__(self, problem: ReprojectionProblem, layout: _Layout) -> None:
+    def __init__(self, problem: ReprojectionProblem, layout: _Layout, *, soft_l1_px: float = 0.0) -> None:
         self.problem = problem
         self.layout = layout
+        self.soft_l1_px = float(soft_l1_px)  # 0: mean squared error
         self.mask = (problem.sqrt_w > 0)  # (F, M, C)
         self.count = int(self.mask.sum())
         self.evaluations = 0
@@ -261,7 +278,10 @@ class _Objective:
     def __call__(self, x_np: np.ndarray) -> tuple[float, np.ndarray]:
         self.evaluations += 1
         x = torch.tensor(x_np, dtype=F64, requires_grad=True)
-        loss = self.squared_errors(x).sum() / self.count
+        squared = self.squared_errors(x)
+        f2 = self.soft_l1_px ** 2
+        total = squared.sum() if f2 == 0 else (2 * f2 * (torch.sqrt(1 + squared / f2) - 1)).sum()
+        loss = total / self.count
         loss.backward()
         value = float(loss.detach())
         if not math.isfinite(value):
@@ -443,7 +463,16 @@ def learn_skeleton(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarray, u
         x = lm("poses", x0, False, options.pose_iterations)
         x = lm("skeleton", x, True, options.joint_iterations)
         x = restart_poses(x)
+    if options.loss not in ("mse", "soft_l1") or not options.loss_scale_px > 0:
+        raise ValueError(f"loss must be 'mse' or 'soft_l1' with loss_scale_px > 0, got {options.loss!r}, "
+                         f"{options.loss_scale_px!r}")
+    if options.loss == "soft_l1":
+        objective.soft_l1_px = options.loss_scale_px
     final = lbfgsb("polish", x, options.max_iterations)
+    for cycle in range(1, options.cycles):
+        with threadpool_limits(limits=1, user_api="blas"):
+            x = restart_poses(final.x)
+        final = lbfgsb(f"polish {cycle + 1}", x, options.max_iterations)
     converged = final.nit < options.max_iterations
 
     x = torch.as_tensor(final.x, dtype=F64)

@@ -24,11 +24,20 @@ def learn_skeleton(
                                                     help="Skeleton definition overriding the rig's.")] = None,
     max_iterations: Annotated[int, typer.Option("--max-iterations", min=1,
                                                 help="Cap of the final L-BFGS-B stage.")] = 5000,
+    loss: Annotated[str, typer.Option("--loss", help="Objective of the final polish: 'mse' (the paper's and "
+                                                     "the reference's) or 'soft_l1' (robust to a few "
+                                                     "mislabelled points; not the reference's objective).")
+                    ] = "mse",
+    loss_scale_px: Annotated[float, typer.Option("--loss-scale-px", min=0.01,
+                                                 help="Scale of --loss soft_l1, px.")] = 10.0,
 ) -> None:
     """Learn the animal's bone lengths and marker offsets (and a pose per labelled frame) from a
     session's manual labels, inside the allometric, marker and joint-limit boxes."""
     from recon.learn import LearningOptions
     from lab.workflows.learning import learn_session_skeleton
+
+    if loss not in ("mse", "soft_l1"):
+        raise typer.BadParameter(f"expected 'mse' or 'soft_l1', got {loss!r}", param_hint="--loss")
 
     err = consoles.stderr()
     with Progress(TextColumn("{task.description}"), BarColumn(bar_width=None), TextColumn("{task.fields[rms]}"),
@@ -40,7 +49,7 @@ def learn_skeleton(
 
         run, learned, definition = learn_session_skeleton(
             session, labels_run=labels, calibration_run=calibration, name=name, overwrite=overwrite,
-            skeleton_override=skeleton, options=LearningOptions(max_iterations=max_iterations), progress=progress)
+            skeleton_override=skeleton, options=LearningOptions(max_iterations=max_iterations, loss=loss, loss_scale_px=loss_scale_px), progress=progress)
     _report(run, learned, definition)
 
 

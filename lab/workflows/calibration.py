@@ -54,31 +54,50 @@ class FrameSource:
         The image files of a folder (empty otherwise).
     dataset
         For a recorded session: the frames dataset (``/acquisition/cameras/<cam>/frames``).
+    rows
+        For a recorded session: the rows of ``dataset`` that make the recording, in order.
     """
 
     path: Path
     frame_count: int
     images: tuple[Path, ...] = ()
     dataset: str = ""
+    rows: tuple[int, ...] = ()
 
     @classmethod
-    def from_recording(cls, path: str | os.PathLike[str], camera: str) -> FrameSource:
-        """The frames camera ``camera`` stored in the recorded session ``path``."""
+    def from_recording(cls, path: str | os.PathLike[str], cameras: Sequence[str]) -> dict[str, FrameSource]:
+        """Every camera's frames stored in the recorded session ``path``, aligned by trigger.
+
+        Only triggers that every camera stored a frame for are used (a frame one camera
+        dropped removes that view from all), so view k is the same instant in every camera.
+        """
         import h5py
 
         path = Path(path)
-        where = f"/acquisition/cameras/{camera}/frames"
+        positions: dict[str, np.ndarray] = {}
         try:
             with h5py.File(path, "r") as file:
-                if where not in file:
-                    raise InputDataError(f"camera {camera!r}: recording '{path}' has no {where} (record it "
-                                         "with `lab capture --board`)")
-                count = int(file[where].shape[0])
+                for camera in cameras:
+                    base = f"/acquisition/cameras/{camera}"
+                    if f"{base}/frames" not in file or f"{base}/trigger_index" not in file:
+                        raise InputDataError(f"camera {camera!r}: recording '{path}' has no {base}/frames with "
+                                             "trigger_index (record it with `lab capture --board`)")
+                    index = file[f"{base}/trigger_index"][:]
+                    positions[camera] = index
         except OSError as exc:
-            raise InputDataError(f"camera {camera!r}: cannot read recording '{path}': {exc}") from exc
-        if count == 0:
-            raise InputDataError(f"camera {camera!r}: recording '{path}' stored no frames")
-        return cls(path, count, dataset=where)
+            raise InputDataError(f"cannot read recording '{path}': {exc}") from exc
+        common = None
+        for index in positions.values():
+            valid = index[index >= 0]
+            common = valid if common is None else np.intersect1d(common, valid)
+        if common is None or common.size == 0:
+            raise InputDataError(f"recording '{path}' has no trigger that every camera stored a frame for")
+        out = {}
+        for camera, index in positions.items():
+            where = {int(t): k for k, t in enumerate(index) if t >= 0}
+            rows = tuple(where[int(t)] for t in common)
+            out[camera] = cls(path, len(rows), dataset=f"/acquisition/cameras/{camera}/frames", rows=rows)
+        return out
 
     @classmethod
     def open(cls, path: str | os.PathLike[str], camera: str) -> FrameSource:
@@ -112,8 +131,8 @@ class FrameSource:
 
             with h5py.File(self.path, "r") as file:
                 frames = file[self.dataset]
-                for index in range(0, frames.shape[0], step):
-                    yield frames[index]
+                for row in self.rows[::step]:
+                    yield frames[row]
             return
         if self.images:
             for image_path in self.images[::step]:
@@ -276,7 +295,7 @@ def calibrate_session(session_path: str | os.PathLike[str], *,
     if recording is not None:
         if sources:
             raise InputDataError("give recordings per camera or a recorded session, not both")
-        sources = {c.name: FrameSource.from_recording(recording, c.name) for c in rig.cameras}
+        sources = FrameSource.from_recording(recording, [c.name for c in rig.cameras])
     if sources:
         opened = open_sources(rig, sources)
         _check_floor_views(floor_views, len(range(0, opened[rig.cameras[0].name].frame_count, max(step, 1))))

@@ -11,7 +11,9 @@ leaves every flushed frame and the reconciliation of what arrived.
 from __future__ import annotations
 
 import logging
+import os
 import threading
+import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -127,53 +129,89 @@ def capture_session(rig: Rig, out: str | Path, options: CaptureOptions, *,
     if rig.toml_text is None:
         raise ConfigError(f"{rig.source}: the rig's text is needed to record it in the session")
     compression = _compression(rig)
+    _check_recordable(rig)
     rate = rig.sync.frame_rate_hz
     disk = None
     if options.check_disk:
-        ratio = 1.0 if compression is None else 0.2  # LZF: a conservative bound for the check
+        # LZF: the simulated images shrink ~60x, real ones with sensor noise far less
+        all_sim = all(c.backend == "sim" for c in rig.cameras)
+        ratio = 0.2 if compression is not None and all_sim else 1.0
         need_gb = rig.data_rate_bytes_per_s() * options.duration_s * ratio / 1e9 + rig.storage.min_free_gb
         disk = check_disk(out.parent, rig.data_rate_bytes_per_s() * ratio / 1e6, need_gb)
+    _raise_if_stopped(stop)
     started = utc_now()
-    Session.create(out, rig_toml=rig.toml_text, overwrite=options.overwrite).close()
+    # an existing session (--overwrite) is replaced only once the new recording has begun:
+    # a device that fails at start leaves it as it was
+    work = out.with_name(f".{out.name}.recording-{uuid.uuid4().hex[:8]}") if out.exists() else out
+    Session.create(work, rig_toml=rig.toml_text).close()
     parameters = {"rig": rig.source, "duration_s": options.duration_s, "scene": options.scene,
                   "port": options.port, "allow_losses": options.allow_losses, "kinelab": __version__}
     line = SimTriggerLine() if any(c.backend == "sim" for c in rig.cameras) else None
+    recorded = False
     try:
-        scenes = sim_scenes(rig, options.scene, frames=round(options.duration_s * rate),
-                            seed=options.seed) if line is not None else None
-        cameras = build_cameras(rig, line=line, scenes=scenes, faults=options.faults, seed=options.seed)
-        opened = open_trigger_master(rig, port=options.port, line=line,
-                                     use_firmware_sim=options.use_firmware_sim)
-    except LabError:
-        _log_failure(out, parameters, started)
-        raise
-    attrs = {c.name: {"model": c.model or "", "serial": c.id or "", "backend": c.backend,
-                      "exposure_us": c.exposure_us, "gain_db": c.gain_db, "trigger_line": c.trigger_line,
-                      "video_file": "", "codec": "raw" if compression is None else compression}
-             for c in rig.cameras}
-    try:
-        raw = record(out, cameras, camera_settings(rig), opened.master, rate_hz=rate,
-                     pulse_width_us=round(rig.sync.pulse_width_us), duration_s=options.duration_s,
-                     queue_frames=rig.storage.queue_frames, flush_interval_s=rig.storage.flush_interval_s,
-                     compression=compression, camera_attrs=attrs, stop=stop, on_status=on_status,
-                     on_flush=on_flush)
-    except LabError:
-        _log_failure(out, parameters, started)
-        raise
+        try:
+            scenes = sim_scenes(rig, options.scene, frames=round(options.duration_s * rate),
+                                seed=options.seed) if line is not None else None
+            _raise_if_stopped(stop)
+            cameras = build_cameras(rig, line=line, scenes=scenes, faults=options.faults, seed=options.seed)
+            opened = open_trigger_master(rig, port=options.port, line=line,
+                                         use_firmware_sim=options.use_firmware_sim)
+        except LabError:
+            _log_failure(work, parameters, started)
+            raise
+        attrs = {c.name: {"model": c.model or "", "serial": c.id or "", "backend": c.backend,
+                          "exposure_us": c.exposure_us, "gain_db": c.gain_db, "trigger_line": c.trigger_line,
+                          "video_file": "", "codec": "raw" if compression is None else compression}
+                 for c in rig.cameras}
+        try:
+            raw = record(work, cameras, camera_settings(rig), opened.master, rate_hz=rate,
+                         pulse_width_us=max(1, round(rig.sync.pulse_width_us)), duration_s=options.duration_s,
+                         queue_frames=rig.storage.queue_frames, flush_interval_s=rig.storage.flush_interval_s,
+                         compression=compression, camera_attrs=attrs, stop=stop, on_status=on_status,
+                         on_flush=on_flush)
+        except LabError:
+            _log_failure(work, parameters, started)
+            raise
+        finally:
+            opened.close()
+        recorded = True
+        analysis = analyse_capture(raw, rate_hz=rate, imus=rig.imus)
+        store_capture(work, raw, analysis, imus=rig.imus, sync_attrs={
+            "device": rig.sync.device, "master": opened.master.description, "frame_rate_hz": rate,
+            "pulse_width_us": rig.sync.pulse_width_us})
+        status = "interrupted" if analysis.interrupted else ("ok" if analysis.ok else "failed")
+        with Session.open(work, "r+") as session:
+            session.write_attrs("/acquisition", {
+                "purpose": "calibration" if options.scene == "board" else "recording",
+                "frame_rate_hz": rate, "duration_s": options.duration_s, "frames_requested": raw.n_frames})
+            session.log_step("capture", parameters, started, utc_now(),
+                             outputs=["/acquisition", "/sync"], status=status)
     finally:
-        opened.close()
-    analysis = analyse_capture(raw, rate_hz=rate, imus=rig.imus)
-    store_capture(out, raw, analysis, imus=rig.imus, sync_attrs={
-        "device": rig.sync.device, "master": opened.master.description, "frame_rate_hz": rate,
-        "pulse_width_us": rig.sync.pulse_width_us})
-    status = "interrupted" if analysis.interrupted else ("ok" if analysis.ok else "failed")
-    with Session.open(out, "r+") as session:
-        session.write_attrs("/acquisition", {
-            "purpose": "calibration" if options.scene == "board" else "recording",
-            "frame_rate_hz": rate, "duration_s": options.duration_s, "frames_requested": raw.n_frames})
-        session.log_step("capture", parameters, started, utc_now(),
-                         outputs=["/acquisition", "/sync"], status=status)
+        if work != out:
+            if recorded:
+                os.replace(work, out)
+            else:
+                work.unlink(missing_ok=True)
+                log.info("nothing was recorded: '%s' is left as it was", out)
     return CaptureSummary(out, raw, analysis, opened.master.description, disk)
+
+
+def _raise_if_stopped(stop: threading.Event | None) -> None:
+    if stop is not None and stop.is_set():
+        raise KeyboardInterrupt  # Ctrl-C before recording began: nothing to keep
+
+
+def _check_recordable(rig: Rig) -> None:
+    """Refuse, before anything is written, what the recorder cannot honour."""
+    wide = [c.name for c in rig.cameras if c.pixel_format != "Mono8"]
+    if wide:
+        raise ConfigError(f"{rig.source}: cameras[].pixel_format: the recorder stores Mono8 frames only; "
+                          f"{', '.join(wide)} use another format (set pixel_format = \"Mono8\")")
+    triggered = [c.name for c in rig.cameras if c.backend != "sim" and c.trigger_line.startswith("Line")]
+    if rig.sync.device == "sim" and triggered:
+        raise ConfigError(f"{rig.source}: sync.device = \"sim\" sends no electrical triggers, but "
+                          f"{', '.join(triggered)} wait for hardware triggers on their trigger_line; use "
+                          "device = \"teensy\" or trigger_line = \"FreeRun\"")
 
 
 def _log_failure(out: Path, parameters: dict[str, object], started: object) -> None:

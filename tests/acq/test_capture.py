@@ -111,6 +111,22 @@ def firmware_sim() -> Path:
     return FIRMWARE_SIM
 
 
+def wait_for_frames(path: Path, n: int, timeout_s: float = 60.0) -> int:
+    """Watch a recording (SWMR) until camera cam0 has stored at least ``n`` frames."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            with h5py.File(path, "r", libver="latest", swmr=True) as f:
+                ds = f["/acquisition/cameras/cam0/frame_id"]
+                ds.refresh()
+                if ds.shape[0] >= n:
+                    return int(ds.shape[0])
+        except (OSError, KeyError):
+            pass  # not created yet, or not yet in SWMR mode
+        time.sleep(0.2)
+    raise AssertionError(f"{path}: fewer than {n} frames after {timeout_s} s")
+
+
 def stored_frames(path: Path, camera: str) -> tuple[np.ndarray, np.ndarray]:
     """(trigger index stamped in each stored image, stored trigger_index)."""
     with h5py.File(path, "r") as f:
@@ -218,6 +234,17 @@ def test_port_that_is_not_a_teensy(tmp_path: Path, capsys: pytest.CaptureFixture
         assert s.rig_toml is not None
         assert s.provenance()[-1]["status"] == "failed"
         assert not s.has("/acquisition/cameras")
+    # an existing session is replaced only once a new recording has begun
+    before = out.read_bytes()
+    master, slave = pty.openpty()
+    try:
+        code = run(["-q", "capture", "--rig", str(rig), "--duration", "1", "--out", str(out),
+                    "--port", os.ttyname(slave), "--no-disk-check", "--overwrite"])
+    finally:
+        os.close(master)
+        os.close(slave)
+    assert code == HardwareError.exit_code
+    assert out.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["rig.toml", "s.h5"]
 
 
 def test_camera_missing_at_start(tmp_path: Path) -> None:
@@ -230,6 +257,7 @@ def test_camera_missing_at_start(tmp_path: Path) -> None:
     if probe.returncode != 0:
         pytest.skip("Aravis (kinelab[aravis] and gir1.2-aravis-0.8) is not installed")
     text = rig_text().replace('name = "cam1"\nbackend = "sim"', 'name = "cam1"\nbackend = "aravis"\nid = "127.0.0.2"')
+    text = text.replace('trigger_line = "Line0"\n[cameras.sim]\nposition_mm = [-800', 'trigger_line = "FreeRun"\n[cameras.sim]\nposition_mm = [-800')
     text = text.replace("[cameras.sim]\nposition_mm = [-800", "[unused]\nposition_mm = [-800", 1)
     text = text.replace("[unused]\n", "# no sim table for the aravis camera\n#", 1)
     cut = text.index("# no sim table")
@@ -258,7 +286,7 @@ def test_unplugged_teensy_keeps_a_readable_session(tmp_path: Path, firmware_sim:
         proc = subprocess.Popen([*LAB, "-q", "capture", "--rig", str(rig), "--duration", "5", "--out", str(out),
                                  "--port", port, "--no-disk-check"], stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True, cwd=ROOT)
-        time.sleep(3.0)
+        wait_for_frames(out, 100)
         os.kill(sim.pid, signal.SIGKILL)  # the board disappears
         sim.wait(timeout=5)
         stdout, stderr = proc.communicate(timeout=60)
@@ -272,7 +300,7 @@ def test_unplugged_teensy_keeps_a_readable_session(tmp_path: Path, firmware_sim:
     assert "trigger master" in stderr and "Traceback" not in stderr
     with Session.open(out) as s:
         n = len(s.read_array("/acquisition/cameras/cam0/frame_id").data)
-        assert 50 < n < 500
+        assert 100 <= n < 500
         assert s.has("/acquisition/reconciliation")
 
 
@@ -338,7 +366,7 @@ def test_ctrl_c_stops_cleanly_and_reconciles(tmp_path: Path) -> None:
     proc = subprocess.Popen([*LAB, "-q", "capture", "--rig", str(rig), "--duration", "30", "--out", str(out),
                              "--python-sim", "--no-disk-check"], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, cwd=ROOT)
-    time.sleep(4.0)
+    wait_for_frames(out, 100)
     os.kill(proc.pid, signal.SIGINT)
     stdout, stderr = proc.communicate(timeout=60)
     assert proc.returncode == INTERRUPTED_EXIT_CODE, stdout + stderr
@@ -347,7 +375,7 @@ def test_ctrl_c_stops_cleanly_and_reconciles(tmp_path: Path) -> None:
     assert table["interrupted"] is True and table["ok"] is True, table
     with Session.open(out) as s:
         sent = len(s.read_array("/sync/trigger_ns").data)
-        assert 50 < sent < 3000
+        assert 100 <= sent < 3000
         for camera in ("cam0", "cam1"):
             assert len(s.read_array(f"/acquisition/cameras/{camera}/frame_id").data) == sent
         assert s.provenance()[-1]["status"] == "interrupted"
@@ -359,12 +387,7 @@ def test_sigkill_mid_recording_leaves_flushed_frames(tmp_path: Path) -> None:
     proc = subprocess.Popen([*LAB, "-q", "capture", "--rig", str(rig), "--duration", "30", "--out", str(out),
                              "--python-sim", "--no-disk-check"], stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, cwd=ROOT)
-    time.sleep(4.0)
-    # while it records, the file can be watched (SWMR)
-    with h5py.File(out, "r", libver="latest", swmr=True) as f:
-        first = f["/acquisition/cameras/cam0/frame_id"]
-        first.refresh()
-        seen = first.shape[0]
+    seen = wait_for_frames(out, 150)  # while it records, the file can be watched (SWMR)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait(timeout=10)
     kept = recover_recording(out)

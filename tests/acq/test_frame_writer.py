@@ -253,7 +253,7 @@ def test_per_camera_queue_bound_protects_the_other_cameras(session_path: Path) -
     assert writer.written == {"cam0": 5, "cam1": 5}
 
 
-def test_streams_are_written_with_the_frames_and_survive_recovery(session_path: Path) -> None:
+def test_streams_are_written_with_the_frames(session_path: Path) -> None:
     streams = {"/acquisition/teensy/trigger/edge_us": StreamSpec(np.int64, (), ("trigger",), "us"),
                "/acquisition/teensy/imu/raw": StreamSpec(np.uint8, (14,), ("sample", "byte"), "1")}
     with FrameWriter(session_path, {"cam0": SHAPE}, streams=streams) as writer:

@@ -79,7 +79,7 @@ def test_camera_frames_follow_the_line_with_wrapping_ids_and_drifting_clock() ->
 
 def test_camera_faults_and_buffer_overrun() -> None:
     line = SimTriggerLine()
-    cam = _camera(line, faults=CameraFaults(drop_every=3))
+    cam = _camera(line, faults=CameraFaults(drop_every=3), n_buffers=1000)
     line.arm(time.monotonic_ns(), 1_000_000, 9)
     got = [read_index(f.image) for f in iter(lambda: cam.grab(0.05), None)]
     assert got == [0, 1, 3, 4, 6, 7]

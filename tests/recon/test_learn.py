@@ -102,6 +102,31 @@ def test_learning_recovers_the_simulated_animal(simulated: Path, rodent) -> None
     assert learned.errors.shape == labels.uv.shape[:-1]
 
 
+def test_soft_l1_resists_mislabelled_points(simulated: Path, rodent) -> None:
+    """2 % of the labels moved 40 px away (clicks on the wrong spot): the mean squared error
+    objective bends the skeleton towards them, the soft-L1 polish much less."""
+    with Session.open(simulated) as s:
+        cameras = read_calibration(s, "truth")
+        labels = read_labels(s, "sim")
+        true_lengths = s.read_array("/ground_truth/sim/group_lengths").data
+    uv = labels.uv.copy()
+    rng = np.random.default_rng(3)
+    labelled = np.argwhere(np.isfinite(uv[..., 0]))
+    bad = labelled[rng.choice(len(labelled), size=len(labelled) // 50, replace=False)]
+    angle = rng.uniform(0, 2 * np.pi, len(bad))
+    uv[tuple(bad.T)] += 40.0 * np.stack([np.cos(angle), np.sin(angle)], axis=1)
+    errors = {}
+    for loss in ("mse", "soft_l1"):
+        learned = learn_skeleton(rodent, cameras, labels.frames, uv, species="rat", weight_g=300.0,
+                                 options=LearningOptions(max_iterations=600, loss=loss, loss_scale_px=5.0))
+        body = [not g.startswith("tail") for g in rodent.length_groups]
+        errors[loss] = float(np.abs(learned.group_lengths - true_lengths)[body].mean())
+    assert errors["soft_l1"] < 0.7 * errors["mse"], errors
+    with pytest.raises(ValueError, match="loss"):
+        learn_skeleton(rodent, cameras, labels.frames, uv, species="rat", weight_g=300.0,
+                       options=LearningOptions(loss="huber"))
+
+
 def test_learn_skeleton_command_stores_the_run(simulated: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert run(["-q", "learn-skeleton", str(simulated), "--labels", "sim", "--calibration", "truth",
                 "--max-iterations", "300"]) == 0
