@@ -55,9 +55,10 @@ STREAMS: dict[str, StreamSpec] = {
                                     {"content": "MPU-9250 registers 0x3B..0x48, big-endian int16"}),
 }
 
-#: Lag of the simulated trigger wire behind the master's schedule, ns: longer than the
-#: waits for the GIL between sending START (or STOP) and arming (or stopping) the wire.
-_SIM_LINE_LAG_NS = 25_000_000
+#: Lag of the simulated trigger wire behind the master's TRIGGER packets, ns: longer than a
+#: STOP -> STATUS round trip (serial time-outs, GIL waits), so that when the STATUS says N
+#: triggers were sent the simulated cameras have not yet exposed trigger N.
+_SIM_LINE_LAG_NS = 150_000_000
 
 
 @dataclass
@@ -292,6 +293,10 @@ def record(session_path: str | Path, cameras: Mapping[str, Camera],
         host_now = time.monotonic_ns()
         new_trig = [(p.frame_index, p.edge_us, host_now) for p in packets if isinstance(p, tp.Trigger)]
         new_imu = [p for p in packets if isinstance(p, tp.Imu)]
+        if new_trig and master.line is not None and not master.line.armed:
+            # the simulated wire starts from the first TRIGGER packet that arrived (after its
+            # edge) plus a fixed lag: the cameras never expose a trigger the master has not sent
+            master.line.arm(host_now - new_trig[0][0] * period_ns + _SIM_LINE_LAG_NS, period_ns, n_frames)
         if new_trig:
             triggers.extend(new_trig)
             rows = np.asarray(new_trig, dtype=np.int64)
@@ -308,12 +313,7 @@ def record(session_path: str | Path, cameras: Mapping[str, Camera],
             writer.append_rows(f"{IMU_STREAM}/raw", np.frombuffer(raw_bytes, dtype=np.uint8).reshape(-1, 14))
 
     try:
-        start_sent = time.monotonic_ns()
         link.start(rate_hz, pulse_width_us, n_frames)
-        if master.line is not None:
-            # the simulated wire follows the master's first edge (2 ms after START) with a
-            # fixed lag, so that the cameras never expose a trigger the master has not sent
-            master.line.arm(start_sent + 2_000_000 + _SIM_LINE_LAG_NS, period_ns, n_frames)
         done_at: float | None = None
         last_disk_check = 0.0
         while True:

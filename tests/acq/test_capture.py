@@ -360,14 +360,19 @@ def test_stalled_teensy_is_a_clear_error(tmp_path: Path, firmware_sim: Path) -> 
         assert len(s.read_array("/acquisition/teensy/trigger/edge_us").data) == 100
 
 
-def test_ctrl_c_stops_cleanly_and_reconciles(tmp_path: Path) -> None:
+@pytest.mark.parametrize("sync", ["--python-sim", "--firmware-sim"])
+def test_ctrl_c_stops_cleanly_and_reconciles(tmp_path: Path, sync: str, request: pytest.FixtureRequest) -> None:
+    """Ctrl-C in a terminal signals the whole foreground process group: the firmware simulator
+    must survive it (it runs in its own session) so that STOP still gets its STATUS."""
+    if sync == "--firmware-sim":
+        request.getfixturevalue("firmware_sim")
     rig = write_rig(tmp_path)
     out = tmp_path / "s.h5"
     proc = subprocess.Popen([*LAB, "-q", "capture", "--rig", str(rig), "--duration", "30", "--out", str(out),
-                             "--python-sim", "--no-disk-check"], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, cwd=ROOT)
+                             sync, "--no-disk-check"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, cwd=ROOT, start_new_session=True)
     wait_for_frames(out, 100)
-    os.kill(proc.pid, signal.SIGINT)
+    os.killpg(proc.pid, signal.SIGINT)  # what the terminal does: lab is its group's leader
     stdout, stderr = proc.communicate(timeout=60)
     assert proc.returncode == INTERRUPTED_EXIT_CODE, stdout + stderr
     assert "interrupted" in stderr and "reconciliation" in stdout
