@@ -45,7 +45,21 @@ RECONCILIATION = "/acquisition/reconciliation"
 
 @dataclass(frozen=True)
 class ImuRecord:
-    """One IMU's samples of a run, converted, with its FSYNC matching."""
+    """One IMU's samples of a run, converted, with its FSYNC matching.
+
+    Attributes
+    ----------
+    name
+        The rig's IMU name.
+    timestamp_us
+        (n,) int64 sample times, Teensy clock, us.
+    samples
+        The samples in physical units (:class:`acq.imu.ImuSamples`).
+    trigger_sample
+        (triggers,) int64 index of the sample carrying each trigger's FSYNC mark, -1 if none.
+    edges
+        FSYNC rising edges detected.
+    """
 
     name: str
     timestamp_us: np.ndarray

@@ -124,7 +124,25 @@ class CameraGrabber(threading.Thread):
 
 @dataclass
 class CaptureStatus:
-    """One update of the live status line."""
+    """One update of the live status line.
+
+    Attributes
+    ----------
+    elapsed_s, duration_s
+        Time since START and the requested length, s.
+    triggers
+        TRIGGER packets received so far.
+    fps
+        Camera name -> frames received per second since START.
+    received, dropped
+        Camera name -> frames received, and frames the writer's queue had to drop.
+    queue_fill
+        Fraction of the writer's queue in use (all cameras), 0..1.
+    disk_mb_s
+        Pixel data written per second since the last update, MB/s (before LZF compression).
+    imu_samples
+        IMU packets received so far.
+    """
 
     elapsed_s: float
     duration_s: float

@@ -215,7 +215,7 @@ class LiveSimCamera:
                 continue
             stamp = int(self.clock.read(np.array([edge]))[0])
             if self.clock.jitter_ns > 0:
-                stamp += int(round(self._rng.normal(0.0, self.clock.jitter_ns)))
+                stamp += round(self._rng.normal(0.0, self.clock.jitter_ns))
             image = self.scene.render(k)
             self.delivered += 1
             return Frame(int(frame_ids(self.first_frame_id + k, 1)[0]), stamp, time.monotonic_ns(), image)
@@ -270,7 +270,7 @@ class SimTeensyPort:
         return min(ends) if ends else None
 
     def _imu_time_us(self, i: int, n: int) -> int:
-        return self._start_us + int(round(n * 1e6 / self.imu_rates_hz[i]))
+        return self._start_us + round(n * 1e6 / self.imu_rates_hz[i])
 
     def _send(self, packet_cls: type[tp.Packet], t_us: int, **fields: object) -> None:
         self._out += tp.encode(packet_cls(self._seq.take(), t_us, **fields))  # type: ignore[arg-type]

@@ -36,7 +36,8 @@ def print_reconciliation(console: object, analysis: object) -> None:
     for column in rows[0]:
         table.add_column(column, justify="left" if column == "source" else "right")
     for row in rows[1:]:
-        lost = row[4] not in ("0", "-") or row[5] not in ("0", "-") or row[6] not in ("0", "-")
+        lost = row[4] not in ("0", "-") or row[5] not in ("0", "-") or row[6] not in ("0", "-") \
+            or (row[3] != "-" and row[3] != row[2])  # received but not stored (writer drops)
         table.add_row(*row, style="red" if lost else None)
     console.print(table)
 

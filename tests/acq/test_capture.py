@@ -214,7 +214,7 @@ def test_camera_vanishing_mid_run(tmp_path: Path) -> None:
         ids = s.read_array("/acquisition/cameras/cam1/frame_id").data
         assert len(ids) == 80
         assert s.provenance()[-1]["status"] == "failed"
-    stamped, index = stored_frames(out, "cam1")
+    _, index = stored_frames(out, "cam1")
     np.testing.assert_array_equal(index, np.arange(80))
 
 
@@ -289,7 +289,7 @@ def test_unplugged_teensy_keeps_a_readable_session(tmp_path: Path, firmware_sim:
         wait_for_frames(out, 100)
         os.kill(sim.pid, signal.SIGKILL)  # the board disappears
         sim.wait(timeout=5)
-        stdout, stderr = proc.communicate(timeout=60)
+        _, stderr = proc.communicate(timeout=60)
     finally:
         if sim.poll() is None:
             os.kill(sim.pid, signal.SIGKILL)
