@@ -18,6 +18,7 @@ import logging
 import os
 import signal
 import subprocess
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -156,7 +157,8 @@ def _start_firmware_sim(args: list[str]) -> tuple[subprocess.Popen[str], str]:
         # its own session: a terminal's Ctrl-C goes to the whole foreground process group, and
         # the simulator must outlive it until lab has sent STOP and read the STATUS
         proc = subprocess.Popen([str(FIRMWARE_SIM), *args], stdout=subprocess.PIPE,
-                                stderr=subprocess.DEVNULL, text=True, start_new_session=True)
+                                stderr=subprocess.DEVNULL, text=True, start_new_session=True,
+                                preexec_fn=_parent_death_signal())  # noqa: PLW1509 - only a bound prctl call
     except OSError as exc:
         raise HardwareError(f"cannot start the firmware simulator {FIRMWARE_SIM}: {exc}; rebuild it with "
                             "`make -C firmware sim` or record with --python-sim") from exc
@@ -166,6 +168,25 @@ def _start_firmware_sim(args: list[str]) -> tuple[subprocess.Popen[str], str]:
         _end_process(proc)
         raise HardwareError(f"the firmware simulator {FIRMWARE_SIM} did not report a pty (got {port!r})")
     return proc, port
+
+
+def _parent_death_signal() -> Callable[[], None] | None:
+    """A pre-exec hook that has the child SIGTERMed when lab dies, even by SIGKILL (Linux).
+
+    libc and ``prctl`` are looked up here, in the parent: between fork and exec the child
+    only calls the bound function (no import, no allocation that could meet a lock held by
+    another thread at the fork).
+    """
+    if sys.platform != "linux":
+        return None
+    import ctypes
+
+    try:
+        prctl = ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+    pr_set_pdeathsig, sigterm = 1, int(signal.SIGTERM)
+    return lambda: prctl(pr_set_pdeathsig, sigterm)
 
 
 def _end_process(proc: subprocess.Popen[str]) -> None:

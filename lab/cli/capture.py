@@ -85,6 +85,9 @@ def capture(
     previous = signal.getsignal(signal.SIGINT)
 
     def on_interrupt(signum: int, frame: object) -> None:
+        if stop.is_set():  # a second Ctrl-C: the user does not want to wait for a clean stop
+            signal.signal(signal.SIGINT, previous)
+            raise KeyboardInterrupt
         stop.set()
 
     in_main = threading.current_thread() is threading.main_thread()

@@ -506,3 +506,30 @@ def test_board_recording_calibrates_the_rig(tmp_path: Path) -> None:
     for cam, true in zip(solved, truth, strict=True):
         assert cam.fx == pytest.approx(true.fx, rel=0.01)
         assert np.linalg.norm(cam.centre_mm - true.centre_mm) < 10.0
+
+
+def test_firmware_simulator_ends_with_lab(firmware_sim: Path) -> None:
+    """A SIGKILLed `lab` leaves no simulator running (Linux parent-death signal)."""
+    if sys.platform != "linux":
+        pytest.skip("PR_SET_PDEATHSIG is Linux-only")
+    code = ("from lab.rig import load_rig; from acq.rig_devices import open_trigger_master; "
+            f"m = open_trigger_master(load_rig({str(ROOT / 'rigs' / 'sim-4cam.toml')!r})); "
+            "print(m.master.description, flush=True); import time; time.sleep(60)")
+    lab = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    assert lab.stdout is not None
+    line = lab.stdout.readline()
+    pid = int(line.split("pid ")[1].split(")")[0])
+    os.kill(lab.pid, signal.SIGKILL)
+    lab.wait(timeout=10)
+    lab.stdout.close()
+    deadline = time.monotonic() + 5
+    state = ""
+    while time.monotonic() < deadline:
+        try:
+            state = Path(f"/proc/{pid}/stat").read_text().split(") ")[1][0]
+        except (FileNotFoundError, ProcessLookupError):
+            state = "gone"
+        if state in ("gone", "Z", "X"):
+            break
+        time.sleep(0.05)
+    assert state in ("gone", "Z", "X"), state  # exited (a zombie until init reaps it)
