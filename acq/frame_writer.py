@@ -229,11 +229,13 @@ class _Stream:
 
 
 class _CameraBuffer:
-    """Frames of one camera waiting to be written (a preallocated block)."""
+    """Frames of one camera waiting to be written as one block (the arrays themselves, not
+    copies: each was copied once, or handed over, when it was appended)."""
 
     def __init__(self, shape: tuple[int, int], capacity: int) -> None:
         self.shape = shape
-        self.images = np.empty((capacity, *shape), dtype=np.uint8)
+        self.capacity = capacity
+        self.images: list[np.ndarray] = []
         self.meta = {name: np.empty(capacity, dtype=np.int64) for name in _META}
         self.n = 0
         self.written = 0  # frames in the file
@@ -485,7 +487,7 @@ class FrameWriter:
         meta = (int(frame_id), int(timestamp_ns), int(host_ns))
         if self._queue is None:
             with self._lock:
-                self._put(camera, image, meta)
+                self._put(camera, image.copy(), meta)  # the caller may reuse its array
                 self._maybe_flush()
             return
         with self._count_lock:
@@ -594,11 +596,11 @@ class FrameWriter:
 
     def _put(self, camera: str, image: np.ndarray, meta: tuple[int, int, int]) -> None:
         buf = self._buffers[camera]
-        buf.images[buf.n] = image
+        buf.images.append(image)
         for name, value in zip(_META, meta):
             buf.meta[name][buf.n] = value
         buf.n += 1
-        if buf.n == buf.images.shape[0]:
+        if buf.n == buf.capacity:
             self._write(camera)
 
     def _write(self, camera: str) -> None:
@@ -612,10 +614,14 @@ class FrameWriter:
         frames.resize(stop, axis=0)
         if frames.chunks[0] == 1 and frames.compression is None:
             # one raw chunk per frame, handed to HDF5 as is: ~10x faster than a slab write
-            for i in range(buf.n):
-                frames.id.write_direct_chunk((start + i, 0, 0), buf.images[i])
+            for i, image in enumerate(buf.images):
+                frames.id.write_direct_chunk((start + i, 0, 0), np.ascontiguousarray(image))
+        elif frames.chunks[0] == 1:
+            for i, image in enumerate(buf.images):  # one compressed chunk per frame
+                frames[start + i] = image
         else:
-            frames[start:stop] = buf.images[:buf.n]
+            frames[start:stop] = np.stack(buf.images)
+        buf.images.clear()
         for name in _META:
             ds[name].resize(stop, axis=0)
             ds[name][start:stop] = buf.meta[name][:buf.n]
