@@ -616,9 +616,6 @@ class FrameWriter:
             # one raw chunk per frame, handed to HDF5 as is: ~10x faster than a slab write
             for i, image in enumerate(buf.images):
                 frames.id.write_direct_chunk((start + i, 0, 0), np.ascontiguousarray(image))
-        elif frames.chunks[0] == 1:
-            for i, image in enumerate(buf.images):  # one compressed chunk per frame
-                frames[start + i] = image
         else:
             frames[start:stop] = np.stack(buf.images)
         buf.images.clear()

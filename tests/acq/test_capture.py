@@ -10,6 +10,7 @@ port that is not a Teensy, an unplugged Teensy, a full disk, Ctrl-C, SIGKILL.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import pty
@@ -18,6 +19,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import h5py
@@ -109,6 +111,21 @@ def firmware_sim() -> Path:
                           check=False)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     return FIRMWARE_SIM
+
+
+@contextlib.contextmanager
+def running_simulator(binary: Path, *args: str) -> Iterator[str]:
+    """The firmware simulator with ``args`` (faults), yielding its pty; ended by its own pid."""
+    sim = subprocess.Popen([str(binary), *args], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        assert sim.stdout is not None
+        yield sim.stdout.readline().strip()
+    finally:
+        if sim.poll() is None:
+            os.kill(sim.pid, signal.SIGTERM)
+        sim.wait(timeout=5)
+        if sim.stdout is not None:
+            sim.stdout.close()
 
 
 def wait_for_frames(path: Path, n: int, timeout_s: float = 60.0) -> int:
@@ -308,19 +325,11 @@ def test_lost_and_corrupted_teensy_packets_are_counted_exactly(tmp_path: Path, f
     """The firmware simulator drops every 50th TRIGGER packet and corrupts every 97th frame on
     the wire: the reconciliation counts both exactly, the frames are still matched to their
     triggers (the missing edges come from the exact schedule), and the exit code says so."""
-    sim = subprocess.Popen([str(firmware_sim), "--drop-every", "50", "--corrupt-every", "97",
-                            "--imu-multiple", "10"], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-    try:
-        assert sim.stdout is not None
-        port = sim.stdout.readline().strip()
-        rig = parse_rig(rig_text(), source="rig.toml")
-        out = tmp_path / "s.h5"
-        summary = capture_session(rig, out, CaptureOptions(duration_s=2.0, check_disk=False, port=port))
-    finally:
-        os.kill(sim.pid, signal.SIGTERM)
-        sim.wait(timeout=5)
-        if sim.stdout is not None:
-            sim.stdout.close()
+    out = tmp_path / "s.h5"
+    with running_simulator(firmware_sim, "--drop-every", "50", "--corrupt-every", "97", "--imu-multiple",
+                           "10") as port:
+        summary = capture_session(parse_rig(rig_text(), source="rig.toml"), out,
+                                  CaptureOptions(duration_s=2.0, check_disk=False, port=port))
     rec = summary.analysis.reconciliation
     teensy = summary.raw.teensy
     corrupted = teensy.decode_errors
@@ -340,19 +349,10 @@ def test_lost_and_corrupted_teensy_packets_are_counted_exactly(tmp_path: Path, f
 
 
 def test_stalled_teensy_is_a_clear_error(tmp_path: Path, firmware_sim: Path) -> None:
-    sim = subprocess.Popen([str(firmware_sim), "--stall-after", "100"], stdout=subprocess.PIPE,
-                           stderr=subprocess.DEVNULL, text=True)
-    try:
-        assert sim.stdout is not None
-        port = sim.stdout.readline().strip()
-        rig = parse_rig(rig_text(), source="rig.toml")
-        out = tmp_path / "s.h5"
-        summary = capture_session(rig, out, CaptureOptions(duration_s=3.0, check_disk=False, port=port))
-    finally:
-        os.kill(sim.pid, signal.SIGTERM)
-        sim.wait(timeout=5)
-        if sim.stdout is not None:
-            sim.stdout.close()
+    out = tmp_path / "s.h5"
+    with running_simulator(firmware_sim, "--stall-after", "100") as port:
+        summary = capture_session(parse_rig(rig_text(), source="rig.toml"), out,
+                                  CaptureOptions(duration_s=3.0, check_disk=False, port=port))
     assert any("stalled" in e for e in summary.analysis.errors), summary.analysis.errors
     assert summary.analysis.reconciliation.triggers_received == 100
     with Session.open(out) as s:
