@@ -315,6 +315,8 @@ def record(session_path: str | Path, cameras: Mapping[str, Camera],
             # the simulated wire starts from the first TRIGGER packet that arrived (after its
             # edge) plus a fixed lag: the cameras never expose a trigger the master has not sent
             master.line.arm(host_now - new_trig[0][0] * period_ns + _SIM_LINE_LAG_NS, period_ns, n_frames)
+        if new_trig and master.line is not None:
+            master.line.release(max(t[0] for t in new_trig) + 1)
         if new_trig:
             triggers.extend(new_trig)
             rows = np.asarray(new_trig, dtype=np.int64)
@@ -375,6 +377,7 @@ def record(session_path: str | Path, cameras: Mapping[str, Camera],
         try:
             status = link.stop()
             if master.line is not None:
+                master.line.release(status.triggers_sent)  # also those whose packets were lost
                 master.line.stop(after=status.triggers_sent)
             consume(link.read_packets(0.0))
             teensy = link.reconcile(status)

@@ -18,6 +18,7 @@
 
 from __future__ import annotations
 
+import bisect
 import logging
 import threading
 import time
@@ -52,6 +53,21 @@ class SimTriggerLine:
         self._period_ns = 0
         self._n_frames = 0
         self._stopped_at: int | None = None
+        self._released = 0  # triggers the master is known to have sent
+        self._release_counts: list[int] = []  # increasing counts, and when each was released
+        self._release_ns: list[int] = []
+
+    def release(self, count: int) -> None:
+        """The master has sent ``count`` triggers: the cameras may expose up to that many.
+
+        A trigger that the master has not sent (it stalled, or was stopped) never reaches
+        the simulated cameras, as on the real wire.
+        """
+        with self._lock:
+            if count > self._released:
+                self._released = int(count)
+                self._release_counts.append(self._released)
+                self._release_ns.append(time.monotonic_ns())
 
     def arm(self, start_ns: int, period_ns: int, n_frames: int) -> None:
         """Start pulsing: first edge at ``start_ns`` (``time.monotonic_ns`` clock)."""
@@ -80,7 +96,20 @@ class SimTriggerLine:
                 last = self._stopped_at if last is None else min(last, self._stopped_at)
             if last is not None and index >= last:
                 return None
+            if index >= self._released:
+                return None  # not sent (yet)
             return self._start_ns + index * self._period_ns
+
+    def available_ns(self, index: int) -> int | None:
+        """When the frame of trigger ``index`` can be handed to the host: its edge, or later
+        if the twin learnt of the pulse later (its TRIGGER packet was lost: the STATUS says so).
+        The exposure itself stays at :meth:`edge_ns`."""
+        edge = self.edge_ns(index)
+        if edge is None:
+            return None
+        with self._lock:
+            released_at = self._release_ns[bisect.bisect_right(self._release_counts, index)]
+        return max(edge, released_at)
 
     @property
     def armed(self) -> bool:
@@ -194,16 +223,17 @@ class LiveSimCamera:
                 raise HardwareError(f"camera {self.name}: device vanished (no response after "
                                     f"{self.delivered} frames)")
             edge = self.line.edge_ns(self._next)
+            ready = self.line.available_ns(self._next) if edge is not None else None
             now = time.monotonic_ns()
-            if edge is None or edge > deadline:
+            if edge is None or ready is None or ready > deadline:
                 time.sleep(max(0.0, (deadline - now) / 1e9))
                 return None
-            if edge > now:
-                time.sleep((edge - now) / 1e9)
+            if ready > now:
+                time.sleep((ready - now) / 1e9)
                 now = time.monotonic_ns()
             k = self._next
             period = max(self.line.period_ns, 1)
-            behind = (now - edge) // period
+            behind = (now - ready) // period
             if behind >= self.n_buffers:  # overwritten in the camera before the host fetched it
                 skip = int(behind - self.n_buffers + 1)
                 self._next += skip

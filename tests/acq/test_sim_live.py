@@ -68,6 +68,7 @@ def test_camera_frames_follow_the_line_with_wrapping_ids_and_drifting_clock() ->
     cam = _camera(line, clock=SimClock(offset_ns=7, drift_ppm=100.0), first_frame_id=65530)
     start = time.monotonic_ns() + 5_000_000
     line.arm(start, 2_000_000, 12)
+    line.release(10**9)
     frames = [cam.grab(0.5) for _ in range(12)]
     assert cam.grab(0.05) is None  # only 12 triggers
     assert [f.frame_id for f in frames] == [65530, 65531, 65532, 65533, 65534, 65535, 1, 2, 3, 4, 5, 6]
@@ -81,17 +82,32 @@ def test_camera_faults_and_buffer_overrun() -> None:
     line = SimTriggerLine()
     cam = _camera(line, faults=CameraFaults(drop_every=3), n_buffers=1000)
     line.arm(time.monotonic_ns(), 1_000_000, 9)
+    line.release(10**9)
     got = [read_index(f.image) for f in iter(lambda: cam.grab(0.05), None)]
     assert got == [0, 1, 3, 4, 6, 7]
     line = SimTriggerLine()
     cam = _camera(line, n_buffers=4)
     line.arm(time.monotonic_ns(), 1_000_000, 0)
+    line.release(10**9)
     time.sleep(0.05)  # the host does not fetch: the camera's 4 buffers overflow
     first = cam.grab(0.1)
     assert first is not None and read_index(first.image) > 40 and cam.lost_in_camera > 40
     line = SimTriggerLine()
     cam = _camera(line, faults=CameraFaults(vanish_after=2))
     line.arm(time.monotonic_ns(), 1_000_000, 0)
+    line.release(10**9)
     assert cam.grab(0.1) is not None and cam.grab(0.1) is not None
     with pytest.raises(HardwareError, match="vanished"):
         cam.grab(0.1)
+
+
+def test_cameras_expose_only_triggers_the_master_sent() -> None:
+    """The wire carries only pulses the master really sent: a stalled master stalls the cameras."""
+    line = SimTriggerLine()
+    cam = _camera(line, n_buffers=1000)
+    line.arm(time.monotonic_ns(), 1_000_000, 0)
+    line.release(3)
+    got = [read_index(f.image) for f in iter(lambda: cam.grab(0.05), None)]
+    assert got == [0, 1, 2]
+    line.release(5)
+    assert [read_index(f.image) for f in iter(lambda: cam.grab(0.05), None)] == [3, 4]
