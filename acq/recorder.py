@@ -55,12 +55,6 @@ STREAMS: dict[str, StreamSpec] = {
                                     {"content": "MPU-9250 registers 0x3B..0x48, big-endian int16"}),
 }
 
-#: Lag of the simulated trigger wire behind the master's TRIGGER packets, ns: longer than a
-#: STOP -> STATUS round trip (serial time-outs, GIL waits), so that when the STATUS says N
-#: triggers were sent the simulated cameras have not yet exposed trigger N.
-_SIM_LINE_LAG_NS = 150_000_000
-
-
 @dataclass
 class TriggerMaster:
     """The trigger master as the recorder uses it.
@@ -311,11 +305,12 @@ def record(session_path: str | Path, cameras: Mapping[str, Camera],
         host_now = time.monotonic_ns()
         new_trig = [(p.frame_index, p.edge_us, host_now) for p in packets if isinstance(p, tp.Trigger)]
         new_imu = [p for p in packets if isinstance(p, tp.Imu)]
-        if new_trig and master.line is not None and not master.line.armed:
-            # the simulated wire starts from the first TRIGGER packet that arrived (after its
-            # edge) plus a fixed lag: the cameras never expose a trigger the master has not sent
-            master.line.arm(host_now - new_trig[0][0] * period_ns + _SIM_LINE_LAG_NS, period_ns, n_frames)
         if new_trig and master.line is not None:
+            # the simulated wire follows the master: its schedule starts at the first TRIGGER
+            # packet, and it carries only the pulses whose packets arrived (or, at the end, that
+            # the STATUS counts), so the cameras never expose a trigger the master has not sent
+            if not master.line.armed:
+                master.line.arm(host_now - new_trig[0][0] * period_ns, period_ns, n_frames)
             master.line.release(max(t[0] for t in new_trig) + 1)
         if new_trig:
             triggers.extend(new_trig)
@@ -387,10 +382,10 @@ def record(session_path: str | Path, cameras: Mapping[str, Camera],
             errors.append(f"trigger master: {exc}")
         if master.line is not None and status is None:
             master.line.stop()  # the master failed: no pulses after those already due
-        # frames of the last triggers may still be on their way (transfer, the simulated
-        # wire's lag): wait until every camera has one per trigger sent, or a deadline
+        # frames of the last triggers may still be on their way (transfer, pulses released by
+        # the STATUS): wait until every camera has one per trigger sent, or a deadline
         expected = status.triggers_sent if status is not None else len(triggers)
-        deadline = time.monotonic() + max(0.3, _SIM_LINE_LAG_NS / 1e9 + 5.0 / rate_hz)
+        deadline = time.monotonic() + max(0.3, 5.0 / rate_hz)
         while time.monotonic() < deadline and any(
                 g.received < expected and g.error is None and g.is_alive() for g in grabbers.values()):
             time.sleep(0.005)

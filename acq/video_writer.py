@@ -416,10 +416,7 @@ def probe_video(path: str | os.PathLike[str]) -> dict[str, object]:
     DependencyError
         If ffmpeg is missing.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise InputDataError(f"video file '{path}' does not exist")
-    exe = find_ffmpeg()
+    path, exe = _video_and_ffmpeg(path)
     proc = subprocess.run([exe, "-hide_banner", "-nostdin", "-i", str(path)],
                           capture_output=True, text=True, errors="replace", timeout=60,
                           check=False)
@@ -429,6 +426,14 @@ def probe_video(path: str | os.PathLike[str]) -> dict[str, object]:
         raise InputDataError(f"'{path}' is not a video ffmpeg can read:\n{tail}")
     return {"codec": match["codec"], "pix_fmt": match["pix"], "width": int(match["w"]),
             "height": int(match["h"])}
+
+
+def _video_and_ffmpeg(path: str | os.PathLike[str]) -> tuple[Path, str]:
+    """An existing video file and the ffmpeg to read it with (InputDataError, DependencyError)."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputDataError(f"video file '{path}' does not exist")
+    return path, find_ffmpeg()
 
 
 def _decode_cmd(exe: str, path: Path, out: Sequence[str]) -> list[str]:
@@ -446,10 +451,7 @@ def count_video_frames(path: str | os.PathLike[str]) -> int:
     DependencyError
         If ffmpeg is missing.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise InputDataError(f"video file '{path}' does not exist")
-    exe = find_ffmpeg()
+    path, exe = _video_and_ffmpeg(path)
     cmd = _decode_cmd(exe, path, ["-f", "null", "-progress", "pipe:1", "-nostats", "-"])
     proc = subprocess.run(cmd, capture_output=True, text=True, errors="replace", check=False)
     if proc.returncode != 0:

@@ -114,12 +114,13 @@ def firmware_sim() -> Path:
 
 
 @contextlib.contextmanager
-def running_simulator(binary: Path, *args: str) -> Iterator[str]:
-    """The firmware simulator with ``args`` (faults), yielding its pty; ended by its own pid."""
+def running_simulator(binary: Path, *args: str) -> Iterator[tuple[str, subprocess.Popen[str]]]:
+    """The firmware simulator with ``args`` (faults), yielding its pty and process; ended by
+    its own pid."""
     sim = subprocess.Popen([str(binary), *args], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     try:
         assert sim.stdout is not None
-        yield sim.stdout.readline().strip()
+        yield sim.stdout.readline().strip(), sim
     finally:
         if sim.poll() is None:
             os.kill(sim.pid, signal.SIGTERM)
@@ -294,12 +295,9 @@ def test_camera_missing_at_start(tmp_path: Path) -> None:
 
 
 def test_unplugged_teensy_keeps_a_readable_session(tmp_path: Path, firmware_sim: Path) -> None:
-    sim = subprocess.Popen([str(firmware_sim)], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-    try:
-        assert sim.stdout is not None
-        port = sim.stdout.readline().strip()
-        rig = write_rig(tmp_path)
-        out = tmp_path / "s.h5"
+    rig = write_rig(tmp_path)
+    out = tmp_path / "s.h5"
+    with running_simulator(firmware_sim) as (port, sim):
         proc = subprocess.Popen([*LAB, "-q", "capture", "--rig", str(rig), "--duration", "5", "--out", str(out),
                                  "--port", port, "--no-disk-check"], stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True, cwd=ROOT)
@@ -307,12 +305,6 @@ def test_unplugged_teensy_keeps_a_readable_session(tmp_path: Path, firmware_sim:
         os.kill(sim.pid, signal.SIGKILL)  # the board disappears
         sim.wait(timeout=5)
         _, stderr = proc.communicate(timeout=60)
-    finally:
-        if sim.poll() is None:
-            os.kill(sim.pid, signal.SIGKILL)
-            sim.wait(timeout=5)
-        if sim.stdout is not None:
-            sim.stdout.close()
     assert proc.returncode == HardwareError.exit_code, stderr
     assert "trigger master" in stderr and "Traceback" not in stderr
     with Session.open(out) as s:
@@ -327,7 +319,7 @@ def test_lost_and_corrupted_teensy_packets_are_counted_exactly(tmp_path: Path, f
     triggers (the missing edges come from the exact schedule), and the exit code says so."""
     out = tmp_path / "s.h5"
     with running_simulator(firmware_sim, "--drop-every", "50", "--corrupt-every", "97", "--imu-multiple",
-                           "10") as port:
+                           "10") as (port, _):
         summary = capture_session(parse_rig(rig_text(), source="rig.toml"), out,
                                   CaptureOptions(duration_s=2.0, check_disk=False, port=port))
     rec = summary.analysis.reconciliation
@@ -350,7 +342,7 @@ def test_lost_and_corrupted_teensy_packets_are_counted_exactly(tmp_path: Path, f
 
 def test_stalled_teensy_is_a_clear_error(tmp_path: Path, firmware_sim: Path) -> None:
     out = tmp_path / "s.h5"
-    with running_simulator(firmware_sim, "--stall-after", "100") as port:
+    with running_simulator(firmware_sim, "--stall-after", "100") as (port, _):
         summary = capture_session(parse_rig(rig_text(), source="rig.toml"), out,
                                   CaptureOptions(duration_s=3.0, check_disk=False, port=port))
     assert any("stalled" in e for e in summary.analysis.errors), summary.analysis.errors
