@@ -1,6 +1,6 @@
 """Skeleton learning: accuracy on simulated animals, residuals and time on the real rig's labels.
 
-Run:  .venv/bin/python benchmarks/bench_learning.py [--quick]
+Run:  .venv/bin/python benchmarks/bench_learning.py [--quick | --polish-reference]
 
 Each case runs in its own process (peak memory is per case). Simulated cases: a rat of
 150 g and of 500 g and a 30 g mouse, two seeds each, 200 labelled frames (labels with
@@ -81,6 +81,81 @@ def _real_case(table: str, work: Path) -> dict:
             "lengths_mm": dict(zip(skeleton.length_groups, [round(float(v), 2) for v in learned.group_lengths]))}
 
 
+def _polish_reference(work: Path) -> dict:
+    """The reference's own table_1 fit (x_calib) polished by our final stage on the same objective.
+
+    Shows whether a lower mean squared error goes with a lower median: our optimiser continues
+    from the reference's optimum (L-BFGS-B, Jacobi-preconditioned, ftol 2^-23), without the
+    fresh starts. Uses recon.learn's internals: a benchmark, not an API.
+    """
+    import math
+
+    import numpy as np
+    import scipy.optimize
+    import torch
+    from threadpoolctl import threadpool_limits
+
+    from detect.session_io import read_labels
+    from lab.session import Session
+    from recon import learn
+    from recon.formats.acm import read_acm_skeleton_fit
+    from recon.gauss_newton import ReprojectionProblem, Scales
+    from recon.session_io import read_calibration
+    from recon.skeleton import load_skeleton
+
+    session = work / "session.h5"
+    subprocess.run(LAB + ["import", "acm", str(session), "--rig", str(ROOT / "rigs" / "acm-table-2021.toml"),
+                          "--calibration-dir", str(DATA), "--labels", str(DATA / "table_1" / "labels_manual.npz")],
+                   check=True, stdout=subprocess.DEVNULL)
+    with Session.open(session) as s:
+        cameras = read_calibration(s, "acm")
+        labels = read_labels(s, "acm-manual")
+    skeleton = load_skeleton("acm-rodent")
+    fit = read_acm_skeleton_fit(DATA / "table_1" / "x_calib.npy", skeleton)
+    uv = np.asarray(labels.uv, dtype=float)
+    offset_bounds = skeleton.offset_bounds(72.0)
+    layout = learn._Layout(skeleton, uv.shape[0], offset_bounds)
+    problem = ReprojectionProblem(skeleton, cameras, uv, None, layout.A, layout.b, layout.free_rotation,
+                                  Scales(learn.LENGTH_SCALE_MM, learn.ROOT_SCALE_MM, learn.ROTATION_SCALE))
+    objective = learn._Objective(problem, layout)
+    bounds = learn._bounds(layout, skeleton, skeleton.length_bounds("rat", 72.0), offset_bounds)
+    rotations = fit.rotations.reshape(layout.F, -1)
+    x0 = np.concatenate([fit.group_lengths_mm / learn.LENGTH_SCALE_MM,
+                         [fit.marker_offsets_mm[m, a] / learn.LENGTH_SCALE_MM for m, a in layout.offset_columns],
+                         np.concatenate([fit.root_position_mm / learn.ROOT_SCALE_MM,
+                                         rotations[:, layout.free_rotation] / learn.ROTATION_SCALE], 1).ravel()])
+    lower = np.array([-np.inf if lo is None else lo for lo, _ in bounds])
+    upper = np.array([np.inf if hi is None else hi for _, hi in bounds])
+    x0 = np.clip(x0, lower, upper)
+
+    def statistics(x: np.ndarray) -> list[float]:
+        with torch.no_grad():
+            e = torch.sqrt(objective.squared_errors(torch.as_tensor(x))).numpy()[objective.mask.numpy()]
+        return [float(e.mean()), float(np.median(e)), float(np.sqrt((e ** 2).mean()))]
+
+    n_global = layout.G + layout.K
+    xt = torch.as_tensor(x0)
+    norms = problem.column_norms(xt[:n_global], xt[n_global:].reshape(layout.F, layout.P))
+    positive = norms > 1e-9 * norms.max()
+    scale = np.where(positive, 1.0 / np.maximum(norms, 1e-300), 1.0)
+    scale /= np.median(scale[positive])
+    y_bounds = [(None if lo is None else lo / scale[k], None if hi is None else hi / scale[k])
+                for k, (lo, hi) in enumerate(bounds)]
+
+    def fun(y: np.ndarray) -> tuple[float, np.ndarray]:
+        value, grad = objective(y * scale)
+        return value, grad * scale
+
+    with threadpool_limits(limits=1, user_api="blas"):
+        result = scipy.optimize.minimize(fun, x0 / scale, jac=True, method="L-BFGS-B", bounds=y_bounds,
+                                         options={"ftol": 2.0 ** -23, "gtol": 0.0, "maxcor": 20, "maxls": 200,
+                                                  "maxiter": 5000})
+    return {"case": "real table_1, the reference's x_calib polished", "labels": int(objective.count),
+            "reference_mean_median_rmse_px": statistics(x0),
+            "polished_mean_median_rmse_px": statistics(result.x * scale), "iterations": int(result.nit),
+            "message": str(result.message), "final_objective_finite": math.isfinite(result.fun)}
+
+
 def _run_one(spec: str) -> None:
     import torch
 
@@ -88,7 +163,9 @@ def _run_one(spec: str) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         kind, *rest = spec.split(":")
-        if kind == "sim":
+        if kind == "polish-reference":
+            result = _polish_reference(work)
+        elif kind == "sim":
             species, weight, seed, labelled = rest[0], float(rest[1]), int(rest[2]), int(rest[3])
             result = _sim_case(species, weight, seed, labelled, work)
         else:
@@ -101,15 +178,22 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--one", help=argparse.SUPPRESS)
     parser.add_argument("--quick", action="store_true", help="one simulated case and table_2 only")
+    parser.add_argument("--polish-reference", action="store_true",
+                        help="only: continue the reference's table_1 fit with our final stage")
     args = parser.parse_args()
     if args.one:
         _run_one(args.one)
         return
     specs = [f"sim:{s}:{w}:{seed}:{n}" for s, w, seed, n in SIM_CASES]
+    if args.polish_reference:
+        specs = []
     if args.quick:
         specs = specs[:1]
     if DATA.exists():
-        specs += ["real:table_2"] + ([] if args.quick else ["real:table_1"])
+        if args.polish_reference:
+            specs = ["polish-reference"]
+        else:
+            specs += ["real:table_2"] + ([] if args.quick else ["real:table_1"])
     for spec in specs:
         done = subprocess.run([sys.executable, __file__, "--one", spec], capture_output=True, text=True)
         if done.returncode != 0:

@@ -4,6 +4,7 @@ Run:
   .venv/bin/python benchmarks/bench_reconstruction.py speed      [--frames 1000 --repeats 3]
   .venv/bin/python benchmarks/bench_reconstruction.py accuracy   [--frames 600 --seeds 3]
   .venv/bin/python benchmarks/bench_reconstruction.py real       (needs ../shared/data)
+  .venv/bin/python benchmarks/bench_reconstruction.py sensitivity (needs ../shared/data)
 
 speed: full EM + final smoothing of a simulated recording (4 cameras x 43 markers) with the
 true animal, median of several runs, each in its own process (peak RSS per run); the
@@ -20,6 +21,9 @@ and against time since the last detection, velocity/acceleration tails, bone-ang
 real: the published rig's table_2 DeepLabCut sequences with the skeleton learned from
 table_2's manual labels; reprojection error against confident detections, and the
 leave-one-camera-out error of camera 0 (cam1), for the ACM and the naive skeleton.
+
+sensitivity: the real figures of 81600-82400 at dt = 5 with several equally well fitting
+learned skeletons, and after a fixed number of EM iterations.
 """
 
 from __future__ import annotations
@@ -285,7 +289,7 @@ def _real_session(work: Path) -> Path:
 
 
 def _real_one(session: Path, run: str, start: int, stop: int, step: int, variant: str, leave_out: int | None,
-              em=None) -> dict:
+              em=None, skeleton_run: str = "learned") -> dict:
     from detect.session_io import read_detections
     from lab.session import Session
     from lab.workflows.alignment import align_detections
@@ -296,7 +300,7 @@ def _real_one(session: Path, run: str, start: int, stop: int, step: int, variant
     with Session.open(session) as s:
         det = read_detections(s, run)
         cameras = read_calibration(s, "acm")
-        text, lengths, offsets = read_learned_skeleton(s, "learned")
+        text, lengths, offsets = read_learned_skeleton(s, skeleton_run)
     skeleton = Skeleton.from_toml(text)
     uv, conf, cameras, _ = align_detections(det, cameras, skeleton, run)
     pick = (det.frames >= start) & (det.frames < stop) & ((det.frames - start) % step == 0)
@@ -336,9 +340,45 @@ def real(args: argparse.Namespace) -> None:
                         print(json.dumps(row), flush=True)
 
 
+def sensitivity(args: argparse.Namespace) -> None:
+    """How much 81600-82400 at dt = 5 moves with equally good skeletons, and with the EM iterations.
+
+    Skeletons: table_2's labels learned from initial skeletons scaled by 0.8-1.1 (each fit
+    converges to its own optimum of the same objective, RMS within 1 %); for each, the ACM's
+    reprojection error against the confident detections and with camera 0 left out. Then,
+    for the default skeleton, the same figures after a fixed number of EM iterations.
+    """
+    if not DATA.exists():
+        print(f"skipped: {DATA} not found")
+        return
+    from lab.workflows.learning import learn_session_skeleton
+    from recon.em import EMOptions
+    from recon.learn import LearningOptions
+
+    run, start, stop = "labels_dlc_081600_082400", 81600, 82400
+    with tempfile.TemporaryDirectory() as tmp:
+        session = _real_session(Path(tmp))
+        for scale in (1.0, 0.8, 0.9, 1.1):
+            name = f"start-x{scale}"
+            _, learned, _ = learn_session_skeleton(session, name=name,
+                                                   options=LearningOptions(initial_length_scale=scale))
+            o = learned.overall
+            rows = [_real_one(session, run, start, stop, 5, "acm", leave_out, skeleton_run=name)
+                    for leave_out in (None, 0)]
+            print(json.dumps({"initial_length_scale": scale, "fit_mean_median_rmse_px": [o.mean, o.median, o.rmse],
+                              "all_cameras": [rows[0]["median_px"], rows[0]["p95_px"]],
+                              "cam1_left_out": [rows[1]["median_px"], rows[1]["p95_px"]]}), flush=True)
+        for iterations in (1, 3, 5, 8, 10, 15, 20, 30):
+            em = EMOptions(max_iterations=iterations, parameter_tolerance=0.0)
+            rows = [_real_one(session, run, start, stop, 5, "acm", leave_out, em=em) for leave_out in (None, 0)]
+            print(json.dumps({"em_iterations": iterations, "all_cameras": [rows[0]["median_px"], rows[0]["p95_px"]],
+                              "cam1_left_out": [rows[1]["median_px"], rows[1]["p95_px"]]}), flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("mode", choices=("speed", "accuracy", "real", "one-speed", "one-accuracy"))
+    parser.add_argument("mode", choices=("speed", "accuracy", "real", "sensitivity", "one-speed",
+                                                       "one-accuracy"))
     parser.add_argument("spec", nargs="?")
     parser.add_argument("--frames", type=int, default=None)
     parser.add_argument("--repeats", type=int, default=3)
@@ -359,6 +399,8 @@ def main() -> None:
     elif args.mode == "accuracy":
         args.frames = args.frames or 600
         accuracy(args)
+    elif args.mode == "sensitivity":
+        sensitivity(args)
     else:
         real(args)
 

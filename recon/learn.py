@@ -89,6 +89,9 @@ class LearningOptions:
         on the skeleton. Not the reference's objective: say so when comparing.
     loss_scale_px
         ``f`` of "soft_l1", px.
+    initial_length_scale
+        Factor on the typical skeleton the fit starts from (1: the typical proportions); for
+        checking how much the optimum depends on its start.
     """
 
     ftol: float = 2.0 ** -23
@@ -105,6 +108,7 @@ class LearningOptions:
     cycles: int = 2
     loss: str = "mse"
     loss_scale_px: float = 10.0
+    initial_length_scale: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -332,7 +336,10 @@ def learn_skeleton(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarray, u
     _check_inputs(skeleton, cameras, uv)
     length_bounds = skeleton.length_bounds(species, weight_g)
     offset_bounds = skeleton.offset_bounds(weight_g)
-    typical = np.clip(skeleton.typical_lengths(species, weight_g), length_bounds[:, 0], length_bounds[:, 1])
+    if not options.initial_length_scale > 0:
+        raise ValueError(f"initial_length_scale must be > 0, got {options.initial_length_scale!r}")
+    typical = np.clip(skeleton.typical_lengths(species, weight_g) * options.initial_length_scale,
+                      length_bounds[:, 0], length_bounds[:, 1])
     layout = _Layout(skeleton, uv.shape[0], offset_bounds)
     problem = ReprojectionProblem(skeleton, cameras, uv, None, layout.A, layout.b, layout.free_rotation,
                                   Scales(LENGTH_SCALE_MM, ROOT_SCALE_MM, ROTATION_SCALE))

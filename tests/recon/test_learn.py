@@ -83,14 +83,15 @@ def simulated(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
-def test_learning_recovers_the_simulated_animal(simulated: Path, rodent) -> None:
+@pytest.mark.parametrize("start_scale", [1.0, 0.8], ids=["typical-start", "start-20%-short"])
+def test_learning_recovers_the_simulated_animal(simulated: Path, rodent, start_scale: float) -> None:
     with Session.open(simulated) as s:
         cameras = read_calibration(s, "truth")
         labels = read_labels(s, "sim")
         true_lengths = s.read_array("/ground_truth/sim/group_lengths").data
         true_offsets = s.read_array("/ground_truth/sim/marker_offsets").data
     learned = learn_skeleton(rodent, cameras, labels.frames, labels.uv, species="rat", weight_g=300.0,
-                             options=LearningOptions(max_iterations=800))
+                             options=LearningOptions(max_iterations=800, initial_length_scale=start_scale))
     # labels carry 0.8 px Gaussian noise per axis: a right fit leaves about that (Rayleigh median 0.94 px)
     assert learned.overall.median == pytest.approx(0.94, abs=0.15)
     error = np.abs(learned.group_lengths - true_lengths)
