@@ -11,23 +11,15 @@ import numpy as np
 import pytest
 
 from lab.errors import ConfigError, InputDataError
-from lab.rig import CalibrationBoard
 from recon.calibration.board import MM_PER_INCH, CharucoBoard
 from recon.calibration.render import random_board_poses
 from recon.camera import look_at
 
 
-def make_board(**changes: object) -> CharucoBoard:
-    fields: dict[str, object] = {"type": "charuco", "squares_x": 7, "squares_y": 5,
-                                 "square_mm": 30.0, "marker_mm": 22.0,
-                                 "dictionary": "DICT_4X4_50"}
-    fields.update(changes)
-    return CharucoBoard.from_definition(CalibrationBoard(**fields))
-
-
 @pytest.mark.parametrize("squares_x, squares_y, legacy", [(7, 5, False), (5, 6, False),
                                                           (5, 6, True), (4, 4, True)])
-def test_corner_points_match_opencv(squares_x: int, squares_y: int, legacy: bool) -> None:
+def test_corner_points_match_opencv(squares_x: int, squares_y: int, legacy: bool,
+                                    make_board) -> None:
     board = make_board(squares_x=squares_x, squares_y=squares_y, square_mm=25.0,
                        marker_mm=18.0, legacy_pattern=legacy)
     expected = board.opencv_board().getChessboardCorners()
@@ -39,7 +31,7 @@ def test_corner_points_match_opencv(squares_x: int, squares_y: int, legacy: bool
 
 
 @pytest.mark.parametrize("legacy", [False, True])
-def test_render_equals_opencv_generate_image_at_whole_pixels(legacy: bool) -> None:
+def test_render_equals_opencv_generate_image_at_whole_pixels(legacy: bool, make_board) -> None:
     """At 4 px per mm a 30 mm square is 120 px: no partial pixels, so OpenCV's drawing
     is the exact answer (legacy and modern layouts, both marker placements)."""
     board = make_board(squares_x=5, squares_y=6, square_mm=30.0, marker_mm=22.5,
@@ -65,7 +57,7 @@ def _edges(profile: np.ndarray) -> np.ndarray:
     return np.array(edges)
 
 
-def test_render_is_true_scale_at_fractional_resolution() -> None:
+def test_render_is_true_scale_at_fractional_resolution(make_board) -> None:
     board = make_board(square_mm=30.0, marker_mm=22.0)
     pixels_per_mm, margin_mm = 5.3, 7.0
     reflectance = board.reflectance(pixels_per_mm, margin_mm)
@@ -85,7 +77,7 @@ def test_render_is_true_scale_at_fractional_resolution() -> None:
     np.testing.assert_array_equal(rendered, np.rint(reflectance * 255).astype(np.uint8))
 
 
-def test_save_png_round_trips_with_dpi(tmp_path) -> None:
+def test_save_png_round_trips_with_dpi(tmp_path, make_board) -> None:
     board = make_board()
     path = board.save_png(tmp_path / "board.png", dpi=150, margin_mm=10.0)
     data = path.read_bytes()
@@ -101,7 +93,7 @@ def test_save_png_round_trips_with_dpi(tmp_path) -> None:
     assert read.shape[1] == int(np.ceil((210 + 20) * 150 / MM_PER_INCH))
 
 
-def test_save_pdf_is_true_scale_vector(tmp_path) -> None:
+def test_save_pdf_is_true_scale_vector(tmp_path, make_board) -> None:
     board = make_board()
     data = board.save_pdf(tmp_path / "board.pdf", margin_mm=10.0).read_bytes()
     assert data.startswith(b"%PDF-1.4") and data.rstrip().endswith(b"%%EOF")
@@ -127,7 +119,7 @@ def test_save_pdf_is_true_scale_vector(tmp_path) -> None:
     assert "print at 100 %" in content
 
 
-def test_invalid_inputs_are_reported() -> None:
+def test_invalid_inputs_are_reported(make_board) -> None:
     with pytest.raises(ConfigError, match="CalibrationBoard"):
         CharucoBoard.from_definition({"type": "charuco"})  # type: ignore[arg-type]
     board = make_board()
@@ -139,7 +131,7 @@ def test_invalid_inputs_are_reported() -> None:
         board.render(1000.0)
 
 
-def test_random_board_poses_are_deterministic_and_face_a_camera() -> None:
+def test_random_board_poses_are_deterministic_and_face_a_camera(make_board) -> None:
     board = make_board()
     cameras = [look_at(name, position, (0, 0, 100), focal_px=1000, image_size=(640, 512))
                for name, position in [("a", (800, 0, 500)), ("b", (-800, 0, 500)),

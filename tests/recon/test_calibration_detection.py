@@ -8,7 +8,6 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from lab.errors import InputDataError
-from lab.rig import CalibrationBoard
 from recon.calibration.board import CharucoBoard
 from recon.calibration.detection import (
     BoardMismatchError,
@@ -22,12 +21,6 @@ from recon.camera import Camera, look_at, project
 DISTORTION = (-0.2, 0.1, 1e-3, -2e-3, 0.0)
 
 
-def make_board(**changes: object) -> CharucoBoard:
-    fields: dict[str, object] = {"type": "charuco", "squares_x": 7, "squares_y": 5,
-                                 "square_mm": 30.0, "marker_mm": 22.0,
-                                 "dictionary": "DICT_4X4_50"}
-    fields.update(changes)
-    return CharucoBoard.from_definition(CalibrationBoard(**fields))
 
 
 def facing_pose(board: CharucoBoard, centre_mm: tuple[float, float, float],
@@ -41,7 +34,7 @@ def facing_pose(board: CharucoBoard, centre_mm: tuple[float, float, float],
 
 
 @pytest.fixture(scope="module")
-def board() -> CharucoBoard:
+def board(make_board) -> CharucoBoard:
     return make_board()
 
 
@@ -125,7 +118,7 @@ def test_detection_output_shapes_and_image_types(board: CharucoBoard) -> None:
         detect_charuco(image.astype(np.float32), board)
 
 
-def test_legacy_pattern_mismatch_names_the_fix() -> None:
+def test_legacy_pattern_mismatch_names_the_fix(make_board) -> None:
     printed = make_board(squares_x=5, squares_y=6, legacy_pattern=True)
     defined = make_board(squares_x=5, squares_y=6, legacy_pattern=False)
     image = printed.render(2.5, 15.0)
@@ -140,7 +133,7 @@ def test_legacy_pattern_mismatch_names_the_fix() -> None:
     assert detect_many([image], printed, processes=1)[0].corner_count == 20
 
 
-def test_wrong_dictionary_and_wrong_squares_are_diagnosed(board: CharucoBoard) -> None:
+def test_wrong_dictionary_and_wrong_squares_are_diagnosed(board: CharucoBoard, make_board) -> None:
     image = make_board(dictionary="DICT_5X5_100").render(2.5, 15.0)
     with pytest.raises(BoardMismatchError) as error:
         detect_many([image, image], board, processes=1)
