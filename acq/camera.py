@@ -86,7 +86,7 @@ class FrameRecord:
     trigger_index: np.ndarray
 
     @classmethod
-    def create(cls, frame_id: object, timestamp_ns: object, trigger_index: object) -> "FrameRecord":
+    def create(cls, frame_id: object, timestamp_ns: object, trigger_index: object) -> FrameRecord:
         """Validated constructor: three 1-D integer arrays of one length, ids in 1..65535."""
         arrays = [np.asarray(a) for a in (frame_id, timestamp_ns, trigger_index)]
         for name, arr in zip(("frame_id", "timestamp_ns", "trigger_index"), arrays):

@@ -67,8 +67,8 @@ def _real_case(table: str, work: Path) -> dict:
     subprocess.run(LAB + ["import", "acm", str(session), "--rig", str(ROOT / "rigs" / "acm-table-2021.toml"),
                           "--calibration-dir", str(DATA), "--labels", str(DATA / table / "labels_manual.npz")],
                    check=True, stdout=subprocess.DEVNULL)
-    from recon.learn import LearningOptions
     from lab.workflows.learning import learn_session_skeleton
+    from recon.learn import LearningOptions
 
     started = time.perf_counter()
     _, learned, skeleton = learn_session_skeleton(session, options=LearningOptions())

@@ -75,7 +75,7 @@ class MarkerLabels:
 
     @classmethod
     def create(cls, frames: object, uv: object, camera_names: object, marker_names: object,
-               source: str = "labels") -> "MarkerLabels":
+               source: str = "labels") -> MarkerLabels:
         """Validated constructor (``source`` names the origin in error messages)."""
         frames_ = _check_frames(frames, source)
         cams = _names(camera_names, "camera names", source)
@@ -118,7 +118,7 @@ class MarkerDetections:
 
     @classmethod
     def create(cls, frames: object, uv: object, confidence: object, camera_names: object,
-               marker_names: object, model: str, source: str = "detections") -> "MarkerDetections":
+               marker_names: object, model: str, source: str = "detections") -> MarkerDetections:
         """Validated constructor (``source`` names the origin in error messages)."""
         frames_ = _check_frames(frames, source)
         cams = _names(camera_names, "camera names", source)

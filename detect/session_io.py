@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from lab.session import Session
 from detect.observations import MarkerDetections, MarkerLabels
+from lab.session import Session
 
 _PX_ATTRS = {"origin": "centre of the top-left pixel (OpenCV)"}
 

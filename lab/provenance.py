@@ -53,7 +53,7 @@ RECORD_KEYS: tuple[str, ...] = (
 
 def utc_now() -> str:
     """Return the current time as an ISO 8601 UTC string with microseconds and a ``Z`` suffix."""
-    return format_utc(_dt.datetime.now(_dt.timezone.utc))
+    return format_utc(_dt.datetime.now(_dt.UTC))
 
 
 def format_utc(moment: _dt.datetime | str) -> str:
@@ -87,7 +87,7 @@ def format_utc(moment: _dt.datetime | str) -> str:
     if moment.tzinfo is None or moment.utcoffset() is None:
         raise ValueError(f"time stamp {moment.isoformat()} has no timezone; "
                          "pass a UTC time such as datetime.now(timezone.utc)")
-    utc = moment.astimezone(_dt.timezone.utc)
+    utc = moment.astimezone(_dt.UTC)
     return utc.replace(tzinfo=None).isoformat(timespec="microseconds") + "Z"
 
 

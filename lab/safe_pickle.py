@@ -229,9 +229,8 @@ def load_npy(path: str | os.PathLike[str]) -> object:
         names anything outside the allow-list (the message names the file and the global).
     """
     source = str(path)
-    with _file_errors(source, ".npy file"):
-        with open(path, "rb") as fh:
-            result = _unwrap(_read_array(fh, source))
+    with _file_errors(source, ".npy file"), open(path, "rb") as fh:
+        result = _unwrap(_read_array(fh, source))
     log.debug("loaded %s (restricted unpickler)", source)
     return result
 

@@ -24,8 +24,15 @@ from pydantic import BaseModel, ValidationError
 from pydantic_core import PydanticCustomError
 
 __all__ = [
-    "Problems", "describe_toml_error", "parse_toml_model", "describe_validation_error", "format_key_path",
-    "format_number", "raise_problems", "show_value", "suggest",
+    "Problems",
+    "describe_toml_error",
+    "describe_validation_error",
+    "format_key_path",
+    "format_number",
+    "parse_toml_model",
+    "raise_problems",
+    "show_value",
+    "suggest",
 ]
 
 Loc = tuple[str | int, ...]

@@ -88,7 +88,7 @@ class ReprojectionProblem:
         self.P = 3 + len(free_rotation)
         self.F = observed.shape[0]
 
-    def select_frames(self, index: slice | np.ndarray) -> "ReprojectionProblem":
+    def select_frames(self, index: slice | np.ndarray) -> ReprojectionProblem:
         """The same problem restricted to some frames (shares the model, slices the observations)."""
         view = object.__new__(ReprojectionProblem)
         view.__dict__.update(self.__dict__)

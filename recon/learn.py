@@ -122,7 +122,7 @@ class ResidualStatistics:
     p95: float
 
     @classmethod
-    def of(cls, errors: np.ndarray) -> "ResidualStatistics":
+    def of(cls, errors: np.ndarray) -> ResidualStatistics:
         """Statistics of the finite entries of ``errors`` (NaN entries are ignored)."""
         e = np.asarray(errors, dtype=float)
         e = e[np.isfinite(e)]

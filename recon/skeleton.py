@@ -96,7 +96,7 @@ class BoneSpec(_Strict):
         return value
 
     @model_validator(mode="after")
-    def _mirror_or_own(self) -> "BoneSpec":
+    def _mirror_or_own(self) -> BoneSpec:
         own = {"length": self.length, "free": self.free, "limits_deg": self.limits_deg,
                "rest_rotation_deg": self.rest_rotation_deg}
         if self.mirror is not None:
@@ -125,7 +125,7 @@ class MarkerSpec(_Strict):
     aliases: list[Name] = Field(default_factory=list)
 
     @model_validator(mode="after")
-    def _mirror_or_own(self) -> "MarkerSpec":
+    def _mirror_or_own(self) -> MarkerSpec:
         if self.mirror is not None and (self.offset is not None or self.offset_above_weight is not None):
             raise ValueError(f"a mirrored marker takes its offset from '{self.mirror}'; remove it here")
         if self.mirror is None and self.offset is None:
@@ -381,7 +381,7 @@ class Skeleton:
 
     # ---- construction --------------------------------------------------------------------------
     @classmethod
-    def from_toml(cls, text: str, source: str = "<string>") -> "Skeleton":
+    def from_toml(cls, text: str, source: str = "<string>") -> Skeleton:
         """Parse and validate a skeleton definition.
 
         Parameters

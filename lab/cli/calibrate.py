@@ -7,7 +7,7 @@ import math
 import statistics
 from enum import Enum
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
@@ -68,28 +68,28 @@ def board(
 def run(
     session: Annotated[Path, typer.Argument(help="The session file (its rig names cameras and board).",
                                             show_default=False)],
-    video: Annotated[Optional[list[str]], typer.Option("--video", metavar="CAMERA=FILE", show_default=False,
+    video: Annotated[list[str] | None, typer.Option("--video", metavar="CAMERA=FILE", show_default=False,
                                                        help="A camera's calibration video (repeat per camera).")
                      ] = None,
-    images: Annotated[Optional[list[str]], typer.Option("--images", metavar="CAMERA=FOLDER", show_default=False,
+    images: Annotated[list[str] | None, typer.Option("--images", metavar="CAMERA=FOLDER", show_default=False,
                                                         help="A camera's calibration images, sorted by name.")
                       ] = None,
-    recording: Annotated[Optional[Path], typer.Option("--recording", show_default=False,
+    recording: Annotated[Path | None, typer.Option("--recording", show_default=False,
                                                       help="A session recorded with `lab capture --board`: "
                                                            "its stored frames are every camera's recording.")
                          ] = None,
-    detections: Annotated[Optional[str], typer.Option("--detections", show_default=False,
+    detections: Annotated[str | None, typer.Option("--detections", show_default=False,
                                                       help="Reuse a stored board-detection run instead.")] = None,
     step: Annotated[int, typer.Option("--step", min=1, help="Use every K-th frame.")] = 1,
-    floor_view: Annotated[Optional[list[int]], typer.Option("--floor-view", min=0, show_default=False,
+    floor_view: Annotated[list[int] | None, typer.Option("--floor-view", min=0, show_default=False,
                                                             help="View (after --step) with the board flat on the "
                                                                  "floor: its centre becomes the arena origin, z up; "
                                                                  "repeat for more floor views (better floor plane)."
                                                             )] = None,
-    report_dir: Annotated[Optional[Path], typer.Option("--report-dir", show_default=False,
+    report_dir: Annotated[Path | None, typer.Option("--report-dir", show_default=False,
                                                        help="Folder for the coverage and residual images "
                                                             "(default: <session>-calibration/).")] = None,
-    processes: Annotated[Optional[int], typer.Option("--processes", min=1, show_default=False,
+    processes: Annotated[int | None, typer.Option("--processes", min=1, show_default=False,
                                                      help="Detection processes (default: all CPUs).")] = None,
     free_tangential: Annotated[bool, typer.Option("--free-tangential",
                                                   help="Also fit the tangential distortion p1, p2.")] = False,
@@ -180,9 +180,9 @@ def export(
                                                 "(.yaml/.xml/.json), acm (a folder: multicalibration.npy + "
                                                 "origin_coord.npy).")],
     out: Annotated[Path, typer.Option("--out", help="Output file (a folder for acm).", show_default=False)],
-    calibration: Annotated[Optional[str], typer.Option("--calibration", show_default=False,
+    calibration: Annotated[str | None, typer.Option("--calibration", show_default=False,
                                                        help="Calibration run (default: latest).")] = None,
-    square_mm: Annotated[Optional[float], typer.Option("--square-mm", show_default=False,
+    square_mm: Annotated[float | None, typer.Option("--square-mm", show_default=False,
                                                        help="acm: board square size, mm (default: the rig's).")
                          ] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing file.")] = False,
@@ -200,7 +200,7 @@ def import_(
     session: Annotated[Path, typer.Argument(help="The session file.", show_default=False)],
     file: Annotated[Path, typer.Argument(help="The calibration file.", show_default=False)],
     file_format: Annotated[Format, typer.Option("--format", help="anipose or opencv (acm: `lab import acm`).")],
-    name: Annotated[Optional[str], typer.Option("--name", show_default=False,
+    name: Annotated[str | None, typer.Option("--name", show_default=False,
                                                 help="Calibration run name (default: the format).")] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace a run of that name.")] = False,
 ) -> None:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
@@ -15,12 +15,12 @@ from lab.cli import console as consoles
 
 def learn_skeleton(
     session: Annotated[Path, typer.Argument(help="The session file.", show_default=False)],
-    labels: Annotated[Optional[str], typer.Option("--labels", help="Labels run (default: the latest).")] = None,
-    calibration: Annotated[Optional[str], typer.Option("--calibration",
+    labels: Annotated[str | None, typer.Option("--labels", help="Labels run (default: the latest).")] = None,
+    calibration: Annotated[str | None, typer.Option("--calibration",
                                                        help="Calibration run (default: the latest).")] = None,
     name: Annotated[str, typer.Option("--name", help="Name of the skeleton run to write.")] = "learned",
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing skeleton run.")] = False,
-    skeleton: Annotated[Optional[str], typer.Option("--skeleton",
+    skeleton: Annotated[str | None, typer.Option("--skeleton",
                                                     help="Skeleton definition overriding the rig's.")] = None,
     max_iterations: Annotated[int, typer.Option("--max-iterations", min=1,
                                                 help="Cap of the final L-BFGS-B stage.")] = 5000,
@@ -33,8 +33,8 @@ def learn_skeleton(
 ) -> None:
     """Learn the animal's bone lengths and marker offsets (and a pose per labelled frame) from a
     session's manual labels, inside the allometric, marker and joint-limit boxes."""
-    from recon.learn import LearningOptions
     from lab.workflows.learning import learn_session_skeleton
+    from recon.learn import LearningOptions
 
     if loss not in ("mse", "soft_l1"):
         raise typer.BadParameter(f"expected 'mse' or 'soft_l1', got {loss!r}", param_hint="--loss")
@@ -81,9 +81,9 @@ def _report(run: str, learned, skeleton) -> None:
 
 def fit_poses(
     session: Annotated[Path, typer.Argument(help="The session file.", show_default=False)],
-    detections: Annotated[Optional[str], typer.Option("--detections", help="Detections run (default: latest).")] = None,
-    skeleton: Annotated[Optional[str], typer.Option("--skeleton", help="Skeleton run (default: latest).")] = None,
-    calibration: Annotated[Optional[str], typer.Option("--calibration",
+    detections: Annotated[str | None, typer.Option("--detections", help="Detections run (default: latest).")] = None,
+    skeleton: Annotated[str | None, typer.Option("--skeleton", help="Skeleton run (default: latest).")] = None,
+    calibration: Annotated[str | None, typer.Option("--calibration",
                                                        help="Calibration run (default: latest).")] = None,
     name: Annotated[str, typer.Option("--name", help="Reconstruction run to write.")] = "joint-angle",
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing run.")] = False,
@@ -92,8 +92,8 @@ def fit_poses(
 ) -> None:
     """Fit every frame of a detections run alone (the paper's joint angle model) with the learned
     skeleton, each frame starting from the previous one; writes a reconstruction run."""
-    from recon.posefit import PoseFitOptions
     from lab.workflows.learning import fit_session_poses
+    from recon.posefit import PoseFitOptions
 
     err = consoles.stderr()
     with Progress(TextColumn("{task.description}"), BarColumn(bar_width=None), TimeElapsedColumn(), console=err,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from enum import Enum
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
@@ -32,16 +32,16 @@ class StopRule(str, Enum):
 
 def reconstruct(
     session: Annotated[Path, typer.Argument(help="The session file.", show_default=False)],
-    detections: Annotated[Optional[str], typer.Option("--detections", help="Detections run (default: latest).")] = None,
-    skeleton: Annotated[Optional[str], typer.Option("--skeleton", help="Skeleton run (default: latest).")] = None,
-    calibration: Annotated[Optional[str], typer.Option("--calibration",
+    detections: Annotated[str | None, typer.Option("--detections", help="Detections run (default: latest).")] = None,
+    skeleton: Annotated[str | None, typer.Option("--skeleton", help="Skeleton run (default: latest).")] = None,
+    calibration: Annotated[str | None, typer.Option("--calibration",
                                                        help="Calibration run (default: latest).")] = None,
     variant: Annotated[Variant, typer.Option("--variant", help="acm: limits + temporal model; temporal: no "
                                              "limits; joint-angle: per-frame fit; naive: per-frame fit without "
                                              "limits; surface: triangulated markers.")] = Variant.acm,
-    start: Annotated[Optional[int], typer.Option("--start", min=0,
+    start: Annotated[int | None, typer.Option("--start", min=0,
                                                  help="First frame (default: the run's first).")] = None,
-    stop: Annotated[Optional[int], typer.Option("--stop", min=0,
+    stop: Annotated[int | None, typer.Option("--stop", min=0,
                                                 help="Stop before this frame (default: after the run's last).")] = None,
     step: Annotated[int, typer.Option("--step", min=1, help="Use every K-th frame (the time step).")] = 1,
     threshold: Annotated[float, typer.Option("--confidence", min=0.0, max=1.0,
@@ -55,7 +55,7 @@ def reconstruct(
     chain_frames: Annotated[int, typer.Option("--chain-frames", min=0,
                                               help="Smooth each segment as chains of this many frames side by "
                                                    "side, sharing the noise (faster; 0: one chain).")] = 0,
-    name: Annotated[Optional[str], typer.Option("--name", help="Reconstruction run to write (default: the "
+    name: Annotated[str | None, typer.Option("--name", help="Reconstruction run to write (default: the "
                                                 "variant's name).")] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing run.")] = False,
 ) -> None:

@@ -330,12 +330,11 @@ def calibrate_session(session_path: str | os.PathLike[str], *,
     images += _write_residual_images(result, out_dir)
     parameters = {"detections": detection_path, "floor_views": floor_views, "name": name,
                   "max_rms_px": options.max_rms_px}
-    with Session.open(path, "r+") as session:
-        with session.step("calibrate", parameters) as logged:
-            run = write_calibration_result(session, name, result, board=board_definition,
-                                           detection_run=detection_path, floor_views=floor_views,
-                                           overwrite=overwrite)
-            logged.add_output(run)
+    with Session.open(path, "r+") as session, session.step("calibrate", parameters) as logged:
+        run = write_calibration_result(session, name, result, board=board_definition,
+                                       detection_run=detection_path, floor_views=floor_views,
+                                       overwrite=overwrite)
+        logged.add_output(run)
     return CalibrationSummary(run, detection_path, report, result, tuple(images))
 
 

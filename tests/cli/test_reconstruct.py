@@ -298,14 +298,13 @@ def test_bad_inputs_are_refused_before_anything_is_written(session: Path, capsys
         offsets[3, 1] = np.nan
         _write_skeleton(session, "nan-offsets", load_skeleton("acm-rodent"), offsets=offsets)
     elif prepare == "broken-calibration":
-        with Session.open(session, "r+") as s:
-            with s.new_run("calibration", "broken") as r:
-                for key in ("camera_names", "K", "distortion", "rvec", "tvec", "image_size"):
-                    a = s.read_array(f"/calibration/truth/{key}")
-                    data = a.data.copy()
-                    if key == "K":
-                        data[1, 0, 0] = np.nan
-                    r.write_array(key, data, dims=a.dims, units=a.units)
+        with Session.open(session, "r+") as s, s.new_run("calibration", "broken") as r:
+            for key in ("camera_names", "K", "distortion", "rvec", "tvec", "image_size"):
+                a = s.read_array(f"/calibration/truth/{key}")
+                data = a.data.copy()
+                if key == "K":
+                    data[1, 0, 0] = np.nan
+                r.write_array(key, data, dims=a.dims, units=a.units)
     elif prepare is not None:
         prepare(session)
     before = _sha(session)

@@ -13,7 +13,7 @@ README = Path(__file__).resolve().parents[2] / "README.md"
 def test_readme_table_matches_the_exit_codes() -> None:
     text = README.read_text()
     section = text.split("## Exit codes", 1)[1].split("\n## ", 1)[0]
-    rows = dict(re.findall(r"^\| (\d+) \| (.+?) \|$", section, flags=re.M))
+    rows = dict(re.findall(r"^\| (\d+) \| (.+?) \|$", section, flags=re.MULTILINE))
     assert {int(k): v for k, v in rows.items()} == errors.EXIT_CODES
 
 

@@ -17,7 +17,7 @@ from lab.session import Session
 
 def test_log_step_appends_json_records_in_order(tmp_path: Path) -> None:
     path = tmp_path / "s.h5"
-    start = dt.datetime(2024, 5, 1, 12, 0, tzinfo=dt.timezone.utc)
+    start = dt.datetime(2024, 5, 1, 12, 0, tzinfo=dt.UTC)
     with Session.create(path) as s:
         s.log_step("simulate", {"seed": np.int64(3), "rate": np.float32(0.5), "out": Path("/x/y"),
                                 "flags": np.array([True, False]), "cams": ("a", "b")},
@@ -49,9 +49,8 @@ def test_step_records_only_successful_blocks(tmp_path: Path) -> None:
                 step.add_output(run.write_array("joints", np.zeros((10, 2, 3)),
                                                 dims=("frame", "joint", "xyz"), units="mm"))
             step.parameters["seed_used"] = 42
-        with pytest.raises(ZeroDivisionError):
-            with s.step("reconstruct", {"iterations": 5}):
-                _ = 1 / 0
+        with pytest.raises(ZeroDivisionError), s.step("reconstruct", {"iterations": 5}):
+            _ = 1 / 0
         records = s.provenance()
     assert [r["command"] for r in records] == ["simulate"]
     rec = records[0]
@@ -95,7 +94,7 @@ def test_to_jsonable_converts_numpy_paths_and_models() -> None:
 
 def test_format_utc_normalises_to_utc_with_z() -> None:
     assert format_utc("2024-05-01T14:00:00+02:00") == "2024-05-01T12:00:00.000000Z"
-    assert format_utc(dt.datetime(2024, 5, 1, 12, tzinfo=dt.timezone.utc)) == \
+    assert format_utc(dt.datetime(2024, 5, 1, 12, tzinfo=dt.UTC)) == \
         "2024-05-01T12:00:00.000000Z"
     with pytest.raises(ValueError, match="not ISO 8601"):
         format_utc("yesterday")

@@ -97,7 +97,7 @@ def load_golden_script() -> Any:
 
 def test_create_then_open_round_trips_root_attrs(tmp_path: Path) -> None:
     path = tmp_path / "s.h5"
-    before = dt.datetime.now(dt.timezone.utc)
+    before = dt.datetime.now(dt.UTC)
     with Session.create(path, rig_toml=RIG) as s:
         assert s.mode == "r+"
         created_id = s.session_id
@@ -329,9 +329,8 @@ def test_read_only_session_refuses_every_write(sess_path: Path) -> None:
             with pytest.raises(SessionError, match="read-only") as info:
                 attempt()
             assert str(sess_path) in str(info.value) and "mode='r+'" in str(info.value)
-        with pytest.raises(SessionError, match="read-only"):
-            with s.step("x", {}):
-                pass
+        with pytest.raises(SessionError, match="read-only"), s.step("x", {}):
+            pass
     assert sha256(sess_path) == digest
 
 
@@ -516,11 +515,10 @@ def test_exception_inside_run_leaves_file_identical(tmp_path: Path, kind: str) -
     path = make_session(tmp_path / "s.h5")
     before = snapshot(path)
     with Session.open(path, "r+") as s:
-        with pytest.raises(RuntimeError, match="boom"):
-            with s.new_run(kind, "broken") as run:
-                run.write_array("uv", np.zeros((1, 1, 1, 2)), dims=UVDIMS, units="px")
-                run.write_attrs("", {"x": 1})
-                raise RuntimeError("boom")
+        with pytest.raises(RuntimeError, match="boom"), s.new_run(kind, "broken") as run:
+            run.write_array("uv", np.zeros((1, 1, 1, 2)), dims=UVDIMS, units="px")
+            run.write_attrs("", {"x": 1})
+            raise RuntimeError("boom")
         assert run.state == "aborted"
         assert "broken" not in s.runs(kind)
     assert snapshot(path) == before
@@ -552,10 +550,9 @@ def test_overwrite_replaces_run_at_commit(sess_path: Path) -> None:
 def test_exception_during_overwrite_keeps_old_run(sess_path: Path) -> None:
     before = snapshot(sess_path)
     with Session.open(sess_path, "r+") as s:
-        with pytest.raises(KeyError):
-            with s.new_run("labels", "first", overwrite=True) as run:
-                run.write_array("uv", np.zeros((5, 1, 3, 2)), dims=UVDIMS, units="px")
-                raise KeyError("mid-way")
+        with pytest.raises(KeyError), s.new_run("labels", "first", overwrite=True) as run:
+            run.write_array("uv", np.zeros((5, 1, 3, 2)), dims=UVDIMS, units="px")
+            raise KeyError("mid-way")
         np.testing.assert_array_equal(s.read_array("/labels/first/uv").data,
                                       np.ones((2, 1, 3, 2)))
     assert snapshot(sess_path) == before

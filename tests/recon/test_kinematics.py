@@ -10,8 +10,8 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from recon.kinematics import KinematicTree
-from recon.rotations import rotation_matrix_from_rvec_torch as rodrigues
 from recon.latent import INVERSE_CLAMP, ROOT_SCALE_MM, PoseSpace
+from recon.rotations import rotation_matrix_from_rvec_torch as rodrigues
 from recon.skeleton import Skeleton, load_skeleton
 
 F64 = torch.float64
