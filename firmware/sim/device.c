@@ -4,6 +4,7 @@
 #include <string.h>
 
 #include "cobs.h"
+#include "requests.h"
 
 #define KL_MILLIHZ_US 1000000000ull
 
@@ -100,21 +101,29 @@ static uint64_t imu_deadline(const kl_sim_device_t *d)
     return d->sched.start_us + q * KL_MILLIHZ_US + (r * KL_MILLIHZ_US) / rate;
 }
 
-static void handle_start(kl_sim_device_t *d, const kl_start_t *st, uint64_t now_us)
+/* ---- requests: the core's dispatch (core/requests.h) over this state machine ------------ */
+static void req_send(void *ctx, kl_packet_t *pkt, uint64_t t_us)
 {
-    kl_schedule_t s;
-    if (d->state == KL_STATE_RUNNING) {
-        send_error(d, KL_ERR_BUSY, KL_PKT_START, now_us);
-        return;
-    }
-    if (kl_schedule_init(&s, st->rate_millihz, st->pulse_width_us, st->n_frames,
-                         now_us + KL_SIM_START_LEAD_US) != KL_OK) {
-        send_error(d, KL_ERR_BAD_ARG, KL_PKT_START, now_us);
-        return;
-    }
-    d->sched = s;
+    send_packet((kl_sim_device_t *)ctx, pkt, t_us, 0);
+}
+
+static void req_send_error(void *ctx, uint16_t code, uint32_t detail, uint64_t t_us)
+{
+    send_error((kl_sim_device_t *)ctx, code, detail, t_us);
+}
+
+static uint8_t req_state(void *ctx)
+{
+    return ((const kl_sim_device_t *)ctx)->state;
+}
+
+static void req_start(void *ctx, const kl_schedule_t *s, uint64_t t_us)
+{
+    kl_sim_device_t *d = (kl_sim_device_t *)ctx;
+    (void)t_us;
+    d->sched = *s; /* start_us = request + KL_SIM_START_LEAD_US */
     d->state = KL_STATE_RUNNING;
-    d->frames_requested = st->n_frames;
+    d->frames_requested = s->n_frames;
     d->triggers_sent = 0u;
     d->imu_samples = 0u;
     d->fsync_marks = 0u;
@@ -122,45 +131,38 @@ static void handle_start(kl_sim_device_t *d, const kl_start_t *st, uint64_t now_
     d->fsync_pending = 0;
 }
 
-static void handle(kl_sim_device_t *d, const kl_packet_t *in, uint64_t now_us)
+/* The schedule is virtual: what is due by now_us (edges and IMU samples) happens before the
+ * stop, so the core's deliver() that follows finds nothing left. */
+static void req_stop(void *ctx, uint64_t t_us)
 {
-    kl_packet_t p;
-    memset(&p, 0, sizeof p);
-    switch (in->type) {
-    case KL_PKT_HELLO:
-        p.type = KL_PKT_HELLO_REPLY;
-        p.u.hello_reply.protocol_version = (uint16_t)KL_PROTOCOL_VERSION;
-        p.u.hello_reply.firmware_version = (uint16_t)KL_SIM_FIRMWARE_VERSION;
-        p.u.hello_reply.board = (uint8_t)KL_BOARD_HOST;
-        send_packet(d, &p, now_us, 0);
-        break;
-    case KL_PKT_PING:
-        p.type = KL_PKT_PONG;
-        p.u.ping.token = in->u.ping.token;
-        send_packet(d, &p, now_us, 0);
-        break;
-    case KL_PKT_START:
-        handle_start(d, &in->u.start, now_us);
-        break;
-    case KL_PKT_STOP:
-        if (d->state == KL_STATE_IDLE) {
-            send_error(d, KL_ERR_NOT_RUNNING, KL_PKT_STOP, now_us);
-            break;
-        }
-        kl_sim_tick(d, now_us); /* deliver what is already due */
-        kl_schedule_stop(&d->sched);
-        d->state = KL_STATE_DONE;
-        send_status(d, now_us);
-        break;
-    case KL_PKT_GET_STATUS:
-        kl_sim_tick(d, now_us);
-        send_status(d, now_us);
-        break;
-    default: /* a device -> host type sent to the device */
-        send_error(d, KL_ERR_UNKNOWN_TYPE, in->type, now_us);
-        break;
-    }
+    kl_sim_device_t *d = (kl_sim_device_t *)ctx;
+    kl_sim_tick(d, t_us);
+    kl_schedule_stop(&d->sched);
+    d->state = KL_STATE_DONE;
 }
+
+static void req_deliver(void *ctx, uint64_t t_us)
+{
+    kl_sim_tick((kl_sim_device_t *)ctx, t_us);
+}
+
+static void req_send_status(void *ctx, uint64_t t_us)
+{
+    send_status((kl_sim_device_t *)ctx, t_us);
+}
+
+static const kl_request_ops_t k_sim_requests = {
+    .firmware_version = (uint16_t)KL_SIM_FIRMWARE_VERSION,
+    .board = (uint8_t)KL_BOARD_HOST,
+    .start_lead_us = KL_SIM_START_LEAD_US,
+    .send = req_send,
+    .send_error = req_send_error,
+    .state = req_state,
+    .start = req_start,
+    .stop = req_stop,
+    .deliver = req_deliver,
+    .send_status = req_send_status,
+};
 
 void kl_sim_feed(kl_sim_device_t *d, const uint8_t *buf, size_t n, uint64_t now_us)
 {
@@ -172,7 +174,7 @@ void kl_sim_feed(kl_sim_device_t *d, const uint8_t *buf, size_t n, uint64_t now_
             continue;
         }
         if (rc == KL_OK) {
-            handle(d, &pkt, now_us);
+            kl_request_handle(&k_sim_requests, d, &pkt, now_us);
         } else {
             send_error(d, (uint16_t)rc, 0u, now_us);
         }

@@ -1,9 +1,10 @@
 /* kinelab_sync.ino - Teensy 3.6 / 4.0 / 4.1 camera trigger + MPU-9250 sketch.
  *
  * A thin shim over the portable core (firmware/core: protocol, COBS, CRC, trigger schedule
- * validation, 32->64-bit clock, MPU-9250 driver).  The request handling mirrors the host
- * simulator firmware/sim/device.c (same replies, errors, STATUS totals); see
- * firmware/README.md "Teensy sketch" for pins, timing and how to build it.
+ * validation, 32->64-bit clock, MPU-9250 driver, request dispatch).  Requests are answered by
+ * core/requests.c, as in the host simulator firmware/sim/device.c (same replies, errors,
+ * STATUS totals): the sketch supplies the kl_request_ops_t callbacks (timers, ring buffer,
+ * IMU reset); see firmware/README.md "Teensy sketch" for pins, timing and how to build it.
  *
  *   rise_timer (IntervalTimer): one shot of KL_START_LEAD_US after START (frame 0, as the
  *     simulator), then periodic at 1e9 / rate_millihz µs.
@@ -23,6 +24,7 @@
 extern "C" {
 #include "mpu9250.h"
 #include "protocol.h"
+#include "requests.h"
 #include "trigger_schedule.h"
 }
 
@@ -257,21 +259,31 @@ static void stop_triggers()
     interrupts();
 }
 
-/* ---- requests (mirror of device.c handle / handle_start) ------------------------------- */
-static void handle_start(const kl_start_t *st, uint64_t t_us)
+/* ---- requests: the core's dispatch (core/requests.h, shared with sim/device.c) ---------- */
+static void req_send(void *ctx, kl_packet_t *pkt, uint64_t t_us)
 {
-    kl_schedule_t s;
-    if (g_state == KL_STATE_RUNNING) {
-        send_error(KL_ERR_BUSY, KL_PKT_START, t_us);
-        return;
-    }
-    /* The core validates (rate 0 / > 10 kHz, pulse 0 / >= period -> BAD_ARG). */
-    if (kl_schedule_init(&s, st->rate_millihz, st->pulse_width_us, st->n_frames, t_us) != KL_OK) {
-        send_error(KL_ERR_BAD_ARG, KL_PKT_START, t_us);
-        return;
-    }
+    (void)ctx;
+    send_packet(pkt, t_us);
+}
+
+static void req_send_error(void *ctx, uint16_t code, uint32_t detail, uint64_t t_us)
+{
+    (void)ctx;
+    send_error(code, detail, t_us);
+}
+
+static uint8_t req_state(void *ctx)
+{
+    (void)ctx;
+    return g_state;
+}
+
+/* s: validated by the core (rate 0 / > 10 kHz, pulse 0 / >= period -> BAD_ARG). */
+static void req_start(void *ctx, const kl_schedule_t *s, uint64_t t_us)
+{
+    (void)ctx;
     g_state = KL_STATE_RUNNING;
-    g_frames_requested = st->n_frames;
+    g_frames_requested = s->n_frames;
     g_imu_samples = 0u;
     g_fsync_marks = 0u;
     for (size_t i = 0; i < KL_N_IMU; i++) {
@@ -281,53 +293,40 @@ static void handle_start(const kl_start_t *st, uint64_t t_us)
     noInterrupts();
     g_ring_head = g_ring_tail = g_ring_lost = 0u;
     g_rises = 0u;
-    g_rise_limit = st->n_frames;
-    g_pulse_us = st->pulse_width_us;
+    g_rise_limit = s->n_frames;
+    g_pulse_us = s->pulse_width_us;
     g_rise_active = true;
     interrupts();
-    g_period_us = 1e9f / (float)st->rate_millihz;
+    g_period_us = 1e9f / (float)s->rate_millihz;
     rise_timer.begin(first_rise_isr, (unsigned int)KL_START_LEAD_US);
 }
 
-static void handle(const kl_packet_t *in, uint64_t t_us)
+/* Timers first, so that every edge that happened is in the ring for deliver(). */
+static void req_stop(void *ctx, uint64_t t_us)
 {
-    kl_packet_t p;
-    memset(&p, 0, sizeof p);
-    switch (in->type) {
-    case KL_PKT_HELLO:
-        p.type = KL_PKT_HELLO_REPLY;
-        p.u.hello_reply.protocol_version = (uint16_t)KL_PROTOCOL_VERSION;
-        p.u.hello_reply.firmware_version = (uint16_t)KL_FIRMWARE_VERSION;
-        p.u.hello_reply.board = (uint8_t)KL_BOARD;
-        send_packet(&p, t_us);
-        break;
-    case KL_PKT_PING:
-        p.type = KL_PKT_PONG;
-        p.u.ping.token = in->u.ping.token;
-        send_packet(&p, t_us);
-        break;
-    case KL_PKT_START:
-        handle_start(&in->u.start, t_us);
-        break;
-    case KL_PKT_STOP:
-        if (g_state == KL_STATE_IDLE) {
-            send_error(KL_ERR_NOT_RUNNING, KL_PKT_STOP, t_us);
-            break;
-        }
-        stop_triggers();
-        drain_triggers(); /* deliver what is already due */
-        g_state = KL_STATE_DONE;
-        send_status(t_us);
-        break;
-    case KL_PKT_GET_STATUS:
-        drain_triggers();
-        send_status(t_us);
-        break;
-    default: /* a device -> host type sent to the device */
-        send_error(KL_ERR_UNKNOWN_TYPE, in->type, t_us);
-        break;
-    }
+    (void)ctx;
+    (void)t_us;
+    stop_triggers();
+    g_state = KL_STATE_DONE;
 }
+
+static void req_deliver(void *ctx, uint64_t t_us)
+{
+    (void)ctx;
+    (void)t_us; /* the ring holds measured edges */
+    drain_triggers();
+}
+
+static void req_send_status(void *ctx, uint64_t t_us)
+{
+    (void)ctx;
+    send_status(t_us);
+}
+
+static const kl_request_ops_t k_requests = {
+    (uint16_t)KL_FIRMWARE_VERSION, (uint8_t)KL_BOARD, KL_START_LEAD_US,
+    req_send, req_send_error, req_state, req_start, req_stop, req_deliver, req_send_status,
+};
 
 static void poll_serial()
 {
@@ -343,7 +342,7 @@ static void poll_serial()
             continue;
         }
         if (rc == KL_OK) {
-            handle(&pkt, now_us());
+            kl_request_handle(&k_requests, NULL, &pkt, now_us());
         } else {
             send_error((uint16_t)rc, 0u, now_us());
         }
