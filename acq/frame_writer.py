@@ -434,6 +434,15 @@ class FrameWriter:
         return self._queue.qsize() / max(self._queue.maxsize, 1)
 
     @property
+    def camera_queue_fill(self) -> dict[str, float]:
+        """Camera name -> fraction of its own share of the queue in use, 0..1 (0 when
+        synchronous); a camera at 1 loses its next frames."""
+        if self._queue is None:
+            return dict.fromkeys(self._buffers, 0.0)
+        with self._count_lock:
+            return {name: count / max(self._camera_limit, 1) for name, count in self._queued.items()}
+
+    @property
     def written(self) -> dict[str, int]:
         """Frames in the file per camera (written, not necessarily flushed yet)."""
         return {name: buf.written for name, buf in self._buffers.items()}

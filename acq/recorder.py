@@ -132,6 +132,9 @@ class CaptureStatus:
         Camera name -> frames received, and frames the writer's queue had to drop.
     queue_fill
         Fraction of the writer's queue in use (all cameras), 0..1.
+    camera_queue_fill
+        Camera name -> fraction of that camera's share of the queue in use, 0..1 (a camera
+        at 1 loses frames while the others may still have room).
     disk_mb_s
         Pixel data written per second since the last update, MB/s (before LZF compression).
     imu_samples
@@ -147,6 +150,7 @@ class CaptureStatus:
     queue_fill: float
     disk_mb_s: float
     imu_samples: int
+    camera_queue_fill: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass
@@ -363,7 +367,7 @@ def record(session_path: str | Path, cameras: Mapping[str, Camera],
                     received={n: g.received for n, g in grabbers.items()},
                     dropped={n: writer.dropped[n] for n in grabbers},
                     queue_fill=writer.queue_fill, disk_mb_s=(total - last_written) / (now - last_status) / 1e6,
-                    imu_samples=len(imu_t)))
+                    imu_samples=len(imu_t), camera_queue_fill=writer.camera_queue_fill))
                 last_status, last_written = now, total
     except LabError as exc:
         errors.append(exc.message)

@@ -18,9 +18,12 @@ def _status_text(status: object) -> str:
     assert isinstance(status, CaptureStatus)
     fps = " ".join(f"{name} {value:5.1f}" for name, value in status.fps.items())
     dropped = sum(status.dropped.values())
+    queue = f"queue {100 * status.queue_fill:3.0f} %"
+    if status.camera_queue_fill:
+        fullest = max(status.camera_queue_fill, key=status.camera_queue_fill.__getitem__)
+        queue += f" (fullest {fullest} {100 * status.camera_queue_fill[fullest]:3.0f} %)"
     return (f"{status.elapsed_s:5.1f}/{status.duration_s:g} s  triggers {status.triggers}  fps {fps}  "
-            f"queue {100 * status.queue_fill:3.0f} %  writer drops {dropped}  disk {status.disk_mb_s:6.1f} MB/s  "
-            f"imu {status.imu_samples}")
+            f"{queue}  writer drops {dropped}  disk {status.disk_mb_s:6.1f} MB/s  imu {status.imu_samples}")
 
 
 def print_reconciliation(console: object, analysis: object) -> None:
@@ -63,9 +66,10 @@ def capture(
 ) -> int:
     """Record triggered frames from every camera of the rig, with the Teensy's triggers and IMUs.
 
-    A live status line shows fps per camera, writer queue fill, drops and disk rate. Ctrl-C
-    stops cleanly. At the end a reconciliation table (per camera expected / received /
-    stored / lost / duplicated / unmatched frames, triggers, IMU packets, FSYNC marks) is
+    A live status line shows fps per camera, writer queue fill (and the fullest camera's), drops
+    and disk rate. Ctrl-C stops cleanly. At the end a reconciliation table (per camera
+    expected / received / stored / lost / duplicated / unmatched frames, triggers, IMU packets,
+    FSYNC marks) is
     printed and stored in the session; a recording with losses or device errors exits
     non-zero unless --allow-losses.
     """

@@ -525,3 +525,17 @@ def test_firmware_simulator_ends_with_lab(firmware_sim: Path) -> None:
             break
         time.sleep(0.05)
     assert state in ("gone", "Z", "X"), state  # exited (a zombie until init reaps it)
+
+
+def test_status_line_names_the_camera_whose_queue_is_fullest() -> None:
+    """The queue's total fill hides one camera falling behind; the line names the fullest."""
+    from acq.recorder import CaptureStatus
+    from lab.cli.capture import _status_text
+
+    status = CaptureStatus(elapsed_s=3.0, duration_s=10.0, triggers=300, fps={"cam1": 100.0, "cam2": 61.0},
+                           received={"cam1": 300, "cam2": 183}, dropped={"cam1": 0, "cam2": 4},
+                           queue_fill=0.21, disk_mb_s=8.0, imu_samples=1200,
+                           camera_queue_fill={"cam1": 0.02, "cam2": 0.4})
+    text = _status_text(status)
+    assert "queue  21 % (fullest cam2  40 %)" in text
+    assert "writer drops 4" in text

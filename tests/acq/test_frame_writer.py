@@ -245,7 +245,12 @@ def test_per_camera_queue_bound_protects_the_other_cameras(session_path: Path) -
     with writer._lock:  # hold the writer thread so that nothing leaves the queue meanwhile
         for n in range(50):
             writer.append("cam0", pattern(n), n + 1, n, n)
-        for n in range(5):
+        for n in range(2):
+            writer.append("cam1", pattern(n), n + 1, n, n)
+        assert writer.camera_queue_fill == {"cam0": 1.0, "cam1": 0.4}  # 5 of 5, 2 of 5
+        # the writer thread may already have taken one item off the queue (it waits on the lock)
+        assert writer.queue_fill in (pytest.approx(0.06), pytest.approx(0.07))
+        for n in range(2, 5):
             writer.append("cam1", pattern(n), n + 1, n, n)
     with pytest.raises(DataLossError):
         writer.close()
