@@ -69,9 +69,8 @@ def capture(
     A live status line shows fps per camera, writer queue fill (and the fullest camera's), drops
     and disk rate. Ctrl-C stops cleanly. At the end a reconciliation table (per camera
     expected / received / stored / lost / duplicated / unmatched frames, triggers, IMU packets,
-    FSYNC marks) is
-    printed and stored in the session; a recording with losses or device errors exits
-    non-zero unless --allow-losses.
+    FSYNC marks) is printed and stored in the session; a recording with losses or device
+    errors exits non-zero unless --allow-losses.
     """
     from rich.live import Live
     from rich.text import Text
