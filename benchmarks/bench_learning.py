@@ -133,12 +133,7 @@ def _polish_reference(work: Path) -> dict:
             e = torch.sqrt(objective.squared_errors(torch.as_tensor(x))).numpy()[objective.mask.numpy()]
         return [float(e.mean()), float(np.median(e)), float(np.sqrt((e ** 2).mean()))]
 
-    n_global = layout.G + layout.K
-    xt = torch.as_tensor(x0)
-    norms = problem.column_norms(xt[:n_global], xt[n_global:].reshape(layout.F, layout.P))
-    positive = norms > 1e-9 * norms.max()
-    scale = np.where(positive, 1.0 / np.maximum(norms, 1e-300), 1.0)
-    scale /= np.median(scale[positive])
+    scale = learn.jacobi_scale(problem, layout, x0)
     y_bounds = [(None if lo is None else lo / scale[k], None if hi is None else hi / scale[k])
                 for k, (lo, hi) in enumerate(bounds)]
 

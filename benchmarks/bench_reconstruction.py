@@ -288,12 +288,12 @@ def _real_session(work: Path) -> Path:
     return session
 
 
-def _real_one(session: Path, run: str, start: int, stop: int, step: int, variant: str, leave_out: int | None,
-              em=None, skeleton_run: str = "learned") -> dict:
+def load_real(session: Path, run: str, start: int, stop: int, step: int, skeleton_run: str = "learned"):
+    """(skeleton, cameras, group lengths, offsets, frames, uv, confidence) of every ``step``-th
+    frame of a real detections run in [start, stop), aligned to the learned skeleton."""
     from detect.session_io import read_detections
     from lab.session import Session
     from lab.workflows.alignment import align_detections
-    from recon.reconstruct import ReconstructionOptions, reconstruct
     from recon.session_io import read_calibration, read_learned_skeleton
     from recon.skeleton import Skeleton
 
@@ -304,7 +304,14 @@ def _real_one(session: Path, run: str, start: int, stop: int, step: int, variant
     skeleton = Skeleton.from_toml(text)
     uv, conf, cameras, _ = align_detections(det, cameras, skeleton, run)
     pick = (det.frames >= start) & (det.frames < stop) & ((det.frames - start) % step == 0)
-    uv, conf, frames = uv[pick], conf[pick], det.frames[pick]
+    return skeleton, cameras, lengths, offsets, det.frames[pick], uv[pick], conf[pick]
+
+
+def _real_one(session: Path, run: str, start: int, stop: int, step: int, variant: str, leave_out: int | None,
+              em=None, skeleton_run: str = "learned") -> dict:
+    from recon.reconstruct import ReconstructionOptions, reconstruct
+
+    skeleton, cameras, lengths, offsets, frames, uv, conf = load_real(session, run, start, stop, step, skeleton_run)
     used_conf = conf.copy()
     if leave_out is not None:
         used_conf[:, leave_out] = 0.0
@@ -317,9 +324,9 @@ def _real_one(session: Path, run: str, start: int, stop: int, step: int, variant
     cams = [leave_out] if leave_out is not None else list(range(len(cameras)))
     e = error[:, cams][confident[:, cams]]
     seg = result.segments[0]
-    return {"run": run, "step": step, "frames": int(pick.sum()), "variant": variant, "left_out": leave_out,
+    return {"run": run, "step": step, "frames": len(frames), "variant": variant, "left_out": leave_out,
             "wall_s": wall, "em_iterations": seg.iterations,
-            "ms_per_step_iteration": wall / (pick.sum() * (seg.iterations + 1)) * 1e3,
+            "ms_per_step_iteration": wall / (len(frames) * (seg.iterations + 1)) * 1e3,
             "median_px": float(np.nanmedian(e)), "p95_px": float(np.nanpercentile(e, 95)), "points": int(e.size)}
 
 

@@ -34,23 +34,6 @@ SEQUENCES = {"81600": ("labels_dlc_081600_082400", 81600, 82400),
              "114800": ("labels_dlc_114800_115700", 114800, 115700)}
 
 
-def _load(session: Path, run: str, start: int, stop: int, step: int):
-    from detect.session_io import read_detections
-    from lab.session import Session
-    from lab.workflows.alignment import align_detections
-    from recon.session_io import read_calibration, read_learned_skeleton
-    from recon.skeleton import Skeleton
-
-    with Session.open(session) as s:
-        det = read_detections(s, run)
-        cameras = read_calibration(s, "acm")
-        text, lengths, offsets = read_learned_skeleton(s, "learned")
-    skeleton = Skeleton.from_toml(text)
-    uv, conf, cameras, _ = align_detections(det, cameras, skeleton, run)
-    pick = (det.frames >= start) & (det.frames < stop) & ((det.frames - start) % step == 0)
-    return skeleton, cameras, lengths, offsets, uv[pick], conf[pick]
-
-
 def _problem(skeleton, cameras, lengths, offsets, uv, conf):
     import recon.reconstruct as rr
 
@@ -143,7 +126,7 @@ def main() -> None:
     run, start, stop = SEQUENCES[args.run]
     with tempfile.TemporaryDirectory() as tmp:
         session = bench._real_session(Path(tmp))
-        skeleton, cameras, lengths, offsets, uv, conf = _load(session, run, start, stop, args.step)
+        skeleton, cameras, lengths, offsets, _, uv, conf = bench.load_real(session, run, start, stop, args.step)
     confident = np.isfinite(uv[..., 0]) & (conf > 0.9)
     for relinearisations in args.relinearisations:
         row = {"run": run, "step": args.step, "relinearisations": relinearisations}

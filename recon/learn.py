@@ -293,6 +293,19 @@ class _Objective:
         return value, x.grad.numpy().copy()
 
 
+def jacobi_scale(problem: ReprojectionProblem, layout: _Layout, x: np.ndarray) -> np.ndarray:
+    """Jacobi preconditioning of the layout vector ``x``: the optimiser works on ``y = x / s``
+    with ``s = 1 / |Jacobian column|`` (normalised to a median of 1; 1 for columns that do
+    not move any projection), so a unit step moves the projections about equally for every
+    variable."""
+    n_global = layout.G + layout.K
+    xt = torch.as_tensor(x, dtype=F64)
+    norms = problem.column_norms(xt[:n_global], xt[n_global:].reshape(layout.F, layout.P))
+    positive = norms > 1e-9 * max(norms.max(), 1e-300)
+    scale = np.where(positive, 1.0 / np.maximum(norms, 1e-300), 1.0)
+    return scale / (np.median(scale[positive]) if positive.any() else 1.0)
+
+
 def _check_inputs(skeleton: Skeleton, cameras: CameraSet, uv: np.ndarray) -> None:
     expected = (cameras.names and len(cameras), skeleton.n_markers)
     if uv.ndim != 4 or uv.shape[1:] != (len(cameras), skeleton.n_markers, 2):
@@ -385,14 +398,7 @@ def learn_skeleton(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarray, u
 
     def lbfgsb(stage: str, x: np.ndarray, max_iterations: int) -> scipy.optimize.OptimizeResult:
         nonlocal iterations
-        # Jacobi preconditioning: optimise y = x / s with s = 1 / |J column|
-        scale = np.ones_like(x)
-        if options.precondition:
-            xt = torch.as_tensor(x, dtype=F64)
-            norms = problem.column_norms(xt[:n_global], xt[n_global:].reshape(layout.F, layout.P))
-            positive = norms > 1e-9 * max(norms.max(), 1e-300)
-            scale = np.where(positive, 1.0 / np.maximum(norms, 1e-300), 1.0)
-            scale /= np.median(scale[positive]) if positive.any() else 1.0
+        scale = jacobi_scale(problem, layout, x) if options.precondition else np.ones_like(x)
 
         def scaled_bound(value: float | None, k: int) -> float | None:
             return None if value is None else value / scale[k]
