@@ -4,9 +4,12 @@ Run:  .venv/bin/python benchmarks/bench_learning.py [--quick | --polish-referenc
 
 Each case runs in its own process (peak memory is per case). Simulated cases: a rat of
 150 g and of 500 g and a 30 g mouse, two seeds each, 200 labelled frames (labels with
-0.8 px noise, occlusions as the simulated detector sees them) plus one 600-frame case for
-timing; learned lengths are compared with the truth. Real cases (when ../shared/data is
-present): table_2 (275 frames) and table_1 (188 frames) of the published rig, 72 g rat.
+0.8 px Gaussian noise, occlusions as the simulated detector sees them) plus one 600-frame
+case for timing, learned with the default objective; then the 200-frame cases again with
+labels like real ones (``LabelNoise.realistic``: heavier tails, 1 % on a wrong spot),
+learned with each objective. Learned lengths are compared with the truth. Real cases (when
+../shared/data is present): table_2 (275 frames) and table_1 (188 frames) of the published
+rig, 72 g rat, with each objective.
 """
 
 from __future__ import annotations
@@ -27,12 +30,13 @@ SIM_CASES = [("rat", 150.0, 1, 200), ("rat", 150.0, 2, 200), ("rat", 500.0, 3, 2
 LAB = [sys.executable, "-m", "lab.cli.main", "-q"]
 
 
-def _sim_case(species: str, weight: float, seed: int, labelled: int, work: Path) -> dict:
+def _sim_case(species: str, weight: float, seed: int, labelled: int, label_noise: str, loss: str,
+              work: Path) -> dict:
     import numpy as np
 
     from detect.session_io import read_labels
     from lab.session import Session
-    from recon.learn import learn_skeleton
+    from recon.learn import LearningOptions, learn_skeleton
     from recon.session_io import read_calibration
     from recon.skeleton import load_skeleton
 
@@ -41,18 +45,21 @@ def _sim_case(species: str, weight: float, seed: int, labelled: int, work: Path)
     (work / "rig.toml").write_text(rig)
     session = work / "session.h5"
     subprocess.run(LAB + ["simulate", "--rig", str(work / "rig.toml"), "-n", str(labelled * 10), "--labels",
-                          str(labelled), "--seed", str(seed), "--out", str(session)], check=True)
+                          str(labelled), "--seed", str(seed), "--label-noise", label_noise, "--out", str(session)],
+                   check=True)
     skeleton = load_skeleton("acm-rodent")
     with Session.open(session) as s:
         cameras = read_calibration(s, "truth")
         labels = read_labels(s, "sim")
         truth = s.read_array("/ground_truth/sim/group_lengths").data
     started = time.perf_counter()
-    learned = learn_skeleton(skeleton, cameras, labels.frames, labels.uv, species=species, weight_g=weight)
+    learned = learn_skeleton(skeleton, cameras, labels.frames, labels.uv, species=species, weight_g=weight,
+                             options=LearningOptions(loss=loss))
     wall = time.perf_counter() - started
     error = np.abs(learned.group_lengths - truth)
     o = learned.overall
-    return {"case": f"sim {species} {weight:g} g seed {seed}", "frames": len(labels.frames), "labels": o.count,
+    return {"case": f"sim {species} {weight:g} g seed {seed}", "label_noise": label_noise, "loss": loss,
+            "frames": len(labels.frames), "labels": o.count,
             "wall_s": wall, "iterations": learned.iterations, "mean_px": o.mean, "median_px": o.median,
             "rmse_px": o.rmse, "p95_px": o.p95, "length_error_mean_mm": float(error.mean()),
             "length_error_median_mm": float(np.median(error)), "length_error_max_mm": float(error.max()),
@@ -62,7 +69,7 @@ def _sim_case(species: str, weight: float, seed: int, labelled: int, work: Path)
             "errors_mm": dict(zip(skeleton.length_groups, [round(float(v), 2) for v in error]))}
 
 
-def _real_case(table: str, work: Path) -> dict:
+def _real_case(table: str, loss: str, work: Path) -> dict:
     session = work / "session.h5"
     subprocess.run(LAB + ["import", "acm", str(session), "--rig", str(ROOT / "rigs" / "acm-table-2021.toml"),
                           "--calibration-dir", str(DATA), "--labels", str(DATA / table / "labels_manual.npz")],
@@ -71,11 +78,11 @@ def _real_case(table: str, work: Path) -> dict:
     from recon.learn import LearningOptions
 
     started = time.perf_counter()
-    _, learned, skeleton = learn_session_skeleton(session, options=LearningOptions())
+    _, learned, skeleton = learn_session_skeleton(session, options=LearningOptions(loss=loss))
     wall = time.perf_counter() - started
     o = learned.overall
     binding = [g for g, b in zip(skeleton.length_groups, learned.length_binding()) if b]
-    return {"case": f"real {table}", "frames": len(learned.frames), "labels": o.count, "wall_s": wall,
+    return {"case": f"real {table}", "loss": loss, "frames": len(learned.frames), "labels": o.count, "wall_s": wall,
             "iterations": learned.iterations, "mean_px": o.mean, "median_px": o.median, "rmse_px": o.rmse,
             "p95_px": o.p95, "binding_upper": binding,
             "lengths_mm": dict(zip(skeleton.length_groups, [round(float(v), 2) for v in learned.group_lengths]))}
@@ -162,14 +169,16 @@ def _run_one(spec: str) -> None:
             result = _polish_reference(work)
         elif kind == "sim":
             species, weight, seed, labelled = rest[0], float(rest[1]), int(rest[2]), int(rest[3])
-            result = _sim_case(species, weight, seed, labelled, work)
+            result = _sim_case(species, weight, seed, labelled, rest[4], rest[5], work)
         else:
-            result = _real_case(rest[0], work)
+            result = _real_case(rest[0], rest[1], work)
     result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(json.dumps(result))
 
 
 def main() -> None:
+    from recon.learn import LearningOptions
+
     parser = argparse.ArgumentParser()
     parser.add_argument("--one", help=argparse.SUPPRESS)
     parser.add_argument("--quick", action="store_true", help="one simulated case and table_2 only")
@@ -179,16 +188,21 @@ def main() -> None:
     if args.one:
         _run_one(args.one)
         return
-    specs = [f"sim:{s}:{w}:{seed}:{n}" for s, w, seed, n in SIM_CASES]
-    if args.polish_reference:
-        specs = []
+    default = LearningOptions().loss
+    specs = [f"sim:{s}:{w}:{seed}:{n}:gaussian:{default}" for s, w, seed, n in SIM_CASES]
     if args.quick:
         specs = specs[:1]
+    else:
+        specs += [f"sim:{s}:{w}:{seed}:{n}:realistic:{loss}" for s, w, seed, n in SIM_CASES if n == 200
+                  for loss in ("mse", "soft_l1")]
+    if args.polish_reference:
+        specs = []
     if DATA.exists():
         if args.polish_reference:
             specs = ["polish-reference"]
         else:
-            specs += ["real:table_2"] + ([] if args.quick else ["real:table_1"])
+            tables = ["table_2"] + ([] if args.quick else ["table_1"])
+            specs += [f"real:{table}:{loss}" for table in tables for loss in ("soft_l1", "mse")]
     for spec in specs:
         done = subprocess.run([sys.executable, __file__, "--one", spec], capture_output=True, text=True)
         if done.returncode != 0:

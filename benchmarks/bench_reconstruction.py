@@ -350,10 +350,11 @@ def real(args: argparse.Namespace) -> None:
 def sensitivity(args: argparse.Namespace) -> None:
     """How much 81600-82400 at dt = 5 moves with equally good skeletons, and with the EM iterations.
 
-    Skeletons: table_2's labels learned from initial skeletons scaled by 0.8-1.1 (each fit
-    converges to its own optimum of the same objective, RMS within 1 %); for each, the ACM's
-    reprojection error against the confident detections and with camera 0 left out. Then,
-    for the default skeleton, the same figures after a fixed number of EM iterations.
+    Skeletons: table_2's labels learned with the mean squared error (the reference's objective)
+    from initial skeletons scaled by 0.8-1.1 (each fit converges to its own optimum of the same
+    objective, RMS within 1 %); for each, the ACM's reprojection error against the confident
+    detections and with camera 0 left out. Then, for the mean-squared-error skeleton from the
+    typical start, the same figures after a fixed number of EM iterations.
     """
     if not DATA.exists():
         print(f"skipped: {DATA} not found")
@@ -368,7 +369,7 @@ def sensitivity(args: argparse.Namespace) -> None:
         for scale in (1.0, 0.8, 0.9, 1.1):
             name = f"start-x{scale}"
             _, learned, _ = learn_session_skeleton(session, name=name,
-                                                   options=LearningOptions(initial_length_scale=scale))
+                                                   options=LearningOptions(loss="mse", initial_length_scale=scale))
             o = learned.overall
             rows = [_real_one(session, run, start, stop, 5, "acm", leave_out, skeleton_run=name)
                     for leave_out in (None, 0)]
@@ -377,7 +378,8 @@ def sensitivity(args: argparse.Namespace) -> None:
                               "cam1_left_out": [rows[1]["median_px"], rows[1]["p95_px"]]}), flush=True)
         for iterations in (1, 3, 5, 8, 10, 15, 20, 30):
             em = EMOptions(max_iterations=iterations, parameter_tolerance=0.0)
-            rows = [_real_one(session, run, start, stop, 5, "acm", leave_out, em=em) for leave_out in (None, 0)]
+            rows = [_real_one(session, run, start, stop, 5, "acm", leave_out, em=em, skeleton_run="start-x1.0")
+                    for leave_out in (None, 0)]
             print(json.dumps({"em_iterations": iterations, "all_cameras": [rows[0]["median_px"], rows[0]["p95_px"]],
                               "cam1_left_out": [rows[1]["median_px"], rows[1]["p95_px"]]}), flush=True)
 

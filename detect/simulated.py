@@ -5,7 +5,9 @@ camera, it produces what a trained heatmap detector produces on real video: smal
 noise with heavier tails, high confidence on visible markers, low-confidence guesses on
 occluded ones, random dropouts, and a few CONFIDENT outliers (left/right swaps with the
 marker's mirror partner and far-off false positives) - the errors that break naive
-triangulation. Labels are the visible markers with sub-pixel noise and a few omissions.
+triangulation. Labels are the visible markers with a labeller's noise and a few omissions;
+the ``realistic`` labeller also has heavier tails and clicks a few points on the wrong spot,
+as the residuals of real manual labels show.
 Everything is a deterministic function of the random generator passed in.
 """
 
@@ -160,8 +162,58 @@ def simulate_detections(true_uv: np.ndarray, in_front: np.ndarray, facing_cosine
     return SimulatedObservations(uv=uv, confidence=confidence, visible=visible, outlier=outlier)
 
 
+@dataclass(frozen=True)
+class LabelNoise:
+    """Parameters of the simulated human labeller (pixels and probabilities).
+
+    Attributes
+    ----------
+    sigma_px
+        Standard deviation, per axis, of an ordinary label's error.
+    omission
+        Probability that a visible marker is left unlabelled.
+    heavy_tail_fraction, heavy_tail_sigma_px
+        Fraction of labels with a larger Gaussian error, and its standard deviation per axis
+        (a spot seen at a slant, fur moving over the joint).
+    mislabel_fraction, mislabel_min_px, mislabel_max_px
+        Fraction of labels clicked on the wrong spot, moved in a uniformly random direction
+        by a distance uniform in [min, max].
+    """
+
+    sigma_px: float = 0.8
+    omission: float = 0.05
+    heavy_tail_fraction: float = 0.0
+    heavy_tail_sigma_px: float = 6.0
+    mislabel_fraction: float = 0.0
+    mislabel_min_px: float = 15.0
+    mislabel_max_px: float = 40.0
+
+    @classmethod
+    def realistic(cls) -> LabelNoise:
+        """A labeller whose errors look like the residuals of real manual labels.
+
+        Modelled on the published rig's table_2 labels (72 g rat, 27,297 labels), whose
+        mean-squared-error fit leaves 2.69 / 2.00 / 3.73 px (mean / median / RMSE) and a
+        p95 of 7.5 px: 1.5 px ordinary error, 7 % of labels at 6 px, 1 % on a wrong spot
+        15-40 px away. Simulated animals labelled like this leave 2.42-2.49 / 1.84-1.89 /
+        3.62-3.79 px and a p95 of 6.0-6.2 px under the same fit (``benchmarks/RESULTS.md``):
+        the real labels' RMSE, with a somewhat lighter bulk. The real residuals also hold the
+        skin's motion over the skeleton, which this folds into the label error.
+        """
+        return cls(sigma_px=1.5, heavy_tail_fraction=0.07, mislabel_fraction=0.01)
+
+    @classmethod
+    def named(cls, name: str) -> LabelNoise:
+        """``"gaussian"`` (the defaults) or ``"realistic"``."""
+        if name == "gaussian":
+            return cls()
+        if name == "realistic":
+            return cls.realistic()
+        raise ValueError(f"label noise: expected 'gaussian' or 'realistic', got {name!r}")
+
+
 def simulate_labels(true_uv: np.ndarray, visible: np.ndarray, rng: np.random.Generator,
-                    sigma_px: float = 0.8, omission: float = 0.05) -> np.ndarray:
+                    noise: LabelNoise = LabelNoise()) -> np.ndarray:
     """Simulate manual labels of some frames.
 
     Parameters
@@ -172,16 +224,23 @@ def simulate_labels(true_uv: np.ndarray, visible: np.ndarray, rng: np.random.Gen
         (F, C, M) bool, what a person can see.
     rng
         Random generator.
-    sigma_px
-        Labelling noise.
-    omission
-        Probability that a visible marker is left unlabelled.
+    noise
+        The labeller.
 
     Returns
     -------
     numpy.ndarray
         (F, C, M, 2) px, NaN where unlabelled.
     """
-    labelled = visible & (rng.random(visible.shape) >= omission)
-    uv = true_uv + rng.normal(size=true_uv.shape) * sigma_px
+    labelled = visible & (rng.random(visible.shape) >= noise.omission)
+    sigma = noise.sigma_px
+    if noise.heavy_tail_fraction > 0:
+        heavy = rng.random(visible.shape) < noise.heavy_tail_fraction
+        sigma = np.where(heavy, noise.heavy_tail_sigma_px, noise.sigma_px)[..., None]
+    uv = true_uv + rng.normal(size=true_uv.shape) * sigma
+    if noise.mislabel_fraction > 0:
+        wrong = rng.random(visible.shape) < noise.mislabel_fraction
+        angle = rng.uniform(0.0, 2.0 * np.pi, visible.shape)
+        distance = np.where(wrong, rng.uniform(noise.mislabel_min_px, noise.mislabel_max_px, visible.shape), 0.0)
+        uv = uv + np.stack([distance * np.cos(angle), distance * np.sin(angle)], axis=-1)
     return np.where(labelled[..., None], uv, np.nan)

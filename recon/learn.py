@@ -48,7 +48,7 @@ ROOT_SCALE_MM = 500.0
 ROTATION_SCALE = math.pi / 2
 F64 = torch.float64
 
-#: progress(stage, iteration, mean squared error in px^2)
+#: progress(stage, iteration, objective in px^2: the mean squared error; in a soft-L1 polish, that loss's mean)
 Progress = Callable[[str, int, float], None]
 
 
@@ -82,11 +82,19 @@ class LearningOptions:
         frees frames that the first polish left in a poor local minimum (table_2: RMS error
         3.741 -> 3.726 px, median 2.008 -> 1.998 px; a third and fourth round gain < 0.003 px).
     loss
-        "mse" (the specification's and the reference's objective: mean squared reprojection
-        error) or "soft_l1": the final polish minimises the mean of
-        ``2 f^2 (sqrt(1 + r^2 / f^2) - 1)`` with ``f = loss_scale_px``, quadratic for
-        residuals well below ``f`` and linear beyond, so a few mislabelled points pull less
-        on the skeleton. Not the reference's objective: say so when comparing.
+        Objective of the final L-BFGS-B polish (the Levenberg-Marquardt stages before it
+        always minimise the mean squared error):
+
+        - "soft_l1" (the default): the mean of ``2 f^2 (sqrt(1 + r^2 / f^2) - 1)`` over the
+          labels, ``f = loss_scale_px``, ``r`` the pixel distance. It is the squared error for
+          ``r`` well below ``f`` (the weight of a 5 px residual is 0.89 of the squared error's)
+          and grows only linearly beyond, so a few labels on the wrong spot pull less on the
+          skeleton. On six simulated animals labelled like real labels
+          (``LabelNoise.realistic``) it learned the lengths outside the tail more accurately
+          than the mean squared error in every case (mean error 1.57 against 2.35 mm), and
+          equally well on Gaussian labels (``benchmarks/RESULTS.md``).
+        - "mse": the specification's and the reference implementation's objective, the mean
+          squared reprojection error; use it to reproduce the paper's fit.
     loss_scale_px
         ``f`` of "soft_l1", px.
     initial_length_scale
@@ -106,7 +114,7 @@ class LearningOptions:
     joint_iterations: int = 100
     restart_iterations: int = 30
     cycles: int = 2
-    loss: str = "mse"
+    loss: str = "soft_l1"
     loss_scale_px: float = 10.0
     initial_length_scale: float = 1.0
 
@@ -161,7 +169,10 @@ class LearnedSkeleton:
     converged, message
         Whether the joint fit stopped on its tolerance (not the iteration cap), and why.
     history
-        (K,) objective (mean squared error, px^2) after each iteration.
+        (K,) objective after each iteration, px^2: the mean squared error in the
+        Levenberg-Marquardt stages, then ``loss``'s mean in the L-BFGS-B polish.
+    loss, loss_scale_px
+        The polish's objective (``LearningOptions.loss``) and its scale, px.
     """
 
     group_lengths: np.ndarray
@@ -179,6 +190,8 @@ class LearnedSkeleton:
     converged: bool
     message: str
     history: np.ndarray
+    loss: str = "mse"
+    loss_scale_px: float = 0.0
 
     def length_binding(self, tolerance_mm: float = 1e-3) -> np.ndarray:
         """(G,) int: -1 where a length sits on its lower bound, +1 on its upper, 0 inside."""
@@ -338,7 +351,8 @@ def learn_skeleton(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarray, u
     options
         Optimiser settings.
     progress
-        Called as ``progress(stage, iteration, mse_px2)`` after each iteration.
+        Called as ``progress(stage, iteration, objective_px2)`` after each iteration (the
+        objective of the stage: see ``LearnedSkeleton.history``).
 
     Returns
     -------
@@ -498,4 +512,5 @@ def learn_skeleton(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarray, u
         offset_bounds=offset_bounds, frames=np.asarray(frames, dtype=np.int64), root_position=root_t.numpy().copy(),
         rotations=rotations_t.numpy().copy(), errors=np.swapaxes(errors, 1, 2), camera_names=cameras.names,
         iterations=iterations, evaluations=objective.evaluations, wall_time_s=time.perf_counter() - started,
-        converged=converged, message=str(final.message), history=np.array(history))
+        converged=converged, message=str(final.message), history=np.array(history), loss=options.loss,
+        loss_scale_px=options.loss_scale_px if options.loss == "soft_l1" else 0.0)

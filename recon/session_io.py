@@ -144,10 +144,12 @@ def write_learned_skeleton(session: Session, name: str, skeleton: Skeleton, lear
         run.write_array("per_camera", _statistics_rows(learned.per_camera()), dims=("camera", "statistic"),
                         units="px", attrs={"columns": ["count", "mean", "median", "rmse", "p95"]})
         run.write_array("history", learned.history, dims=("iteration",), units="1",
-                        attrs={"quantity": "mean squared reprojection error, px^2"})
+                        attrs={"quantity": "objective after each iteration, px^2: mean squared reprojection "
+                                           "error, then the polish's loss (see attrs 'loss')"})
         run.write_attrs("", {**attrs, "skeleton": skeleton.name, "iterations": learned.iterations,
                              "evaluations": learned.evaluations, "wall_time_s": learned.wall_time_s,
                              "converged": learned.converged, "message": learned.message,
+                             "loss": learned.loss, "loss_scale_px": learned.loss_scale_px,
                              "labels": overall.count, "mean_px": overall.mean, "median_px": overall.median,
                              "rmse_px": overall.rmse, "p95_px": overall.p95})
     return run.path

@@ -24,10 +24,11 @@ def learn_skeleton(
                                                     help="Skeleton definition overriding the rig's.")] = None,
     max_iterations: Annotated[int, typer.Option("--max-iterations", min=1,
                                                 help="Cap of the final L-BFGS-B stage.")] = 5000,
-    loss: Annotated[str, typer.Option("--loss", help="Objective of the final polish: 'mse' (the paper's and "
-                                                     "the reference's) or 'soft_l1' (robust to a few "
-                                                     "mislabelled points; not the reference's objective).")
-                    ] = "mse",
+    loss: Annotated[str, typer.Option("--loss", help="Objective of the final polish: 'soft_l1' (squared error "
+                                                     "below --loss-scale-px, linear beyond: robust to a few "
+                                                     "mislabelled points) or 'mse' (the paper's and the "
+                                                     "reference implementation's mean squared error).")
+                    ] = "soft_l1",
     loss_scale_px: Annotated[float, typer.Option("--loss-scale-px", min=0.01,
                                                  help="Scale of --loss soft_l1, px.")] = 10.0,
 ) -> None:
@@ -44,20 +45,31 @@ def learn_skeleton(
                   TimeElapsedColumn(), console=err, transient=True) as bar:
         task = bar.add_task("learning the skeleton", total=None, rms="")
 
-        def progress(stage: str, iteration: int, mse: float) -> None:
-            bar.update(task, description=f"{stage}: iteration {iteration}", rms=f"RMS {math.sqrt(mse):.3f} px")
+        def progress(stage: str, iteration: int, objective: float) -> None:
+            quantity = "sqrt(soft-L1)" if loss == "soft_l1" and stage.startswith("polish") else "RMS"
+            bar.update(task, description=f"{stage}: iteration {iteration}",
+                       rms=f"{quantity} {math.sqrt(objective):.3f} px")
 
         run, learned, definition = learn_session_skeleton(
             session, labels_run=labels, calibration_run=calibration, name=name, overwrite=overwrite,
-            skeleton_override=skeleton, options=LearningOptions(max_iterations=max_iterations, loss=loss, loss_scale_px=loss_scale_px), progress=progress)
+            skeleton_override=skeleton,
+            options=LearningOptions(max_iterations=max_iterations, loss=loss, loss_scale_px=loss_scale_px),
+            progress=progress)
     _report(run, learned, definition)
+
+
+def _objective(learned) -> str:
+    if learned.loss == "soft_l1":
+        return f"soft-L1 polish, scale {learned.loss_scale_px:g} px"
+    return "mean squared error"
 
 
 def _report(run: str, learned, skeleton) -> None:
     out = consoles.stdout()
     o = learned.overall
     out.print(f"{run}: skeleton '{skeleton.name}' learned from {len(learned.frames)} frames, {o.count} labels "
-              f"in {learned.wall_time_s:.1f} s ({learned.iterations} iterations; {learned.message})",
+              f"in {learned.wall_time_s:.1f} s ({learned.iterations} iterations, {_objective(learned)}; "
+              f"{learned.message})",
               markup=False, highlight=False)
     out.print(f"  reprojection error: mean {o.mean:.2f} px, median {o.median:.2f} px, RMSE {o.rmse:.2f} px, "
               f"p95 {o.p95:.2f} px", markup=False, highlight=False)

@@ -29,7 +29,7 @@ import os
 import shutil
 import time
 import uuid
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -38,7 +38,7 @@ from acq.session_io import write_camera_frames, write_sync
 from acq.sim import SimCamera, SimClock, SimTrigger
 from detect.observations import MarkerDetections, MarkerLabels
 from detect.session_io import write_detections, write_labels
-from detect.simulated import DetectorNoise, simulate_detections, simulate_labels
+from detect.simulated import DetectorNoise, LabelNoise, simulate_detections, simulate_labels
 from lab import __version__
 from lab.errors import ConfigError, SessionError
 from lab.rig import Rig
@@ -76,12 +76,15 @@ class SimulationSettings:
         Number of frames to label by "hand" (evenly spread), 0 for none.
     noise
         The simulated detector's parameters.
+    label_noise
+        The simulated labeller's parameters.
     """
 
     frames: int
     seed: int = 0
     labelled_frames: int = 200
     noise: DetectorNoise = field(default_factory=DetectorNoise)
+    label_noise: LabelNoise = field(default_factory=LabelNoise)
 
 
 @dataclass(frozen=True)
@@ -221,7 +224,7 @@ def simulate_session(rig: Rig, out: str | os.PathLike[str], settings: Simulation
     detections = MarkerDetections.create(frames, observed.uv, observed.confidence, cameras.names,
                                          skeleton.marker_names, model="simulated detector")
     chosen = _labelled_frames(settings.frames, settings.labelled_frames)
-    label_uv = simulate_labels(true_uv[chosen], observed.visible[chosen], rng)
+    label_uv = simulate_labels(true_uv[chosen], observed.visible[chosen], rng, settings.label_noise)
     labels = MarkerLabels.create(chosen, label_uv, cameras.names, skeleton.marker_names)
     trigger = SimTrigger(rate_hz=rate, pulse_width_us=rig.sync.pulse_width_us, start_ns=1_000_000_000)
     trigger_ns = trigger.trigger_times(settings.frames)
@@ -242,7 +245,8 @@ def simulate_session(rig: Rig, out: str | os.PathLike[str], settings: Simulation
             shutil.copy2(out, tmp)
         with (Session.open(tmp, "r+") if captured else Session.create(tmp, rig_toml=rig.toml_text)) as session:
             parameters = {"rig": rig.source, "frames": settings.frames, "seed": settings.seed,
-                          "labelled_frames": settings.labelled_frames, "captured": captured}
+                          "labelled_frames": settings.labelled_frames, "captured": captured,
+                          "label_noise": asdict(settings.label_noise)}
             with session.step("simulate", parameters) as step:
                 if not captured:
                     write_sync(session, trigger_ns, clock_map,

@@ -8,7 +8,13 @@ import numpy as np
 import pytest
 
 from detect.observations import MarkerDetections, MarkerLabels
-from detect.simulated import DetectorNoise, simulate_detections, simulate_labels, visibility
+from detect.simulated import (
+    DetectorNoise,
+    LabelNoise,
+    simulate_detections,
+    simulate_labels,
+    visibility,
+)
 from lab.errors import InputDataError
 
 SIZE = np.array([[1280.0, 1024.0]])
@@ -63,11 +69,29 @@ def test_occluded_markers_get_low_confidence_guesses_and_offimage_nan() -> None:
 
 def test_labels_have_the_labelling_noise() -> None:
     uv, front = _scene(T=5000, M=3)
-    labels = simulate_labels(uv, front, np.random.default_rng(4), sigma_px=0.8, omission=0.1)
+    labels = simulate_labels(uv, front, np.random.default_rng(4), LabelNoise(sigma_px=0.8, omission=0.1))
     labelled = np.isfinite(labels[..., 0])
     assert labelled.mean() == pytest.approx(0.9, abs=0.01)
     distance = np.linalg.norm(labels - uv, axis=-1)[labelled]
     assert np.median(distance) == pytest.approx(0.8 * math.sqrt(2 * math.log(2)), rel=0.03)
+
+
+def test_realistic_labeller_has_heavy_tails_and_wrong_spots() -> None:
+    uv, front = _scene(T=20000, M=3)
+    noise = LabelNoise.realistic()
+    labels = simulate_labels(uv, front, np.random.default_rng(5), noise)
+    labelled = np.isfinite(labels[..., 0])
+    distance = np.linalg.norm(labels - uv, axis=-1)[labelled]
+    wrong = (distance >= noise.mislabel_min_px) & (distance <= noise.mislabel_max_px)
+    # a 6 px Gaussian label lands beyond 15 px with probability exp(-15^2 / 72) = 4.4 %
+    expected_wrong = noise.mislabel_fraction + noise.heavy_tail_fraction * math.exp(-15 ** 2 / (2 * 6 ** 2))
+    assert wrong.mean() == pytest.approx(expected_wrong, rel=0.15)
+    assert distance.max() <= noise.mislabel_max_px + 6 * noise.heavy_tail_sigma_px
+    # the bulk: a Rayleigh median of 1.5 px per axis, pulled up a little by the heavy tail
+    assert 1.5 * math.sqrt(2 * math.log(2)) < np.median(distance) < 1.1 * 1.5 * math.sqrt(2 * math.log(2))
+    assert LabelNoise.named("gaussian") == LabelNoise()
+    with pytest.raises(ValueError, match="label noise"):
+        LabelNoise.named("sloppy")
 
 
 def test_observation_types_reject_bad_input() -> None:

@@ -133,12 +133,22 @@ def test_learn_skeleton_command_stores_the_run(simulated: Path, capsys: pytest.C
                 "--max-iterations", "300"]) == 0
     out = capsys.readouterr().out
     assert "/skeleton/learned" in out and "reprojection error" in out and "humerus" in out
+    assert "soft-L1 polish, scale 10 px" in " ".join(out.split())  # the default objective, with the figures
     with Session.open(simulated) as s:
         lengths = s.read_array("/skeleton/learned/group_lengths")
         assert lengths.units == "mm" and lengths.data.shape == (19,)
         assert s.read_array("/skeleton/learned/per_camera").data.shape == (4, 5)
-        assert s.read_attrs("/skeleton/learned")["rmse_px"] < 2.0
+        attrs = s.read_attrs("/skeleton/learned")
+        assert attrs["rmse_px"] < 2.0
+        assert attrs["loss"] == "soft_l1" and attrs["loss_scale_px"] == 10.0
         assert s.provenance()[-1]["command"] == "learn-skeleton"
+        assert s.provenance()[-1]["parameters"]["loss"] == "soft_l1"
+    # the reference's objective on request, recorded as such
+    assert run(["-q", "learn-skeleton", str(simulated), "--labels", "sim", "--calibration", "truth",
+                "--max-iterations", "50", "--loss", "mse", "--name", "mse"]) == 0
+    assert "mean squared error" in " ".join(capsys.readouterr().out.split())
+    with Session.open(simulated) as s:
+        assert s.read_attrs("/skeleton/mse")["loss"] == "mse"
     # a second run of the same name is refused before any work; nothing changes
     before = simulated.read_bytes()
     assert run(["learn-skeleton", str(simulated)]) == 4
