@@ -19,7 +19,8 @@ from typing import Protocol
 import cv2
 import numpy as np
 
-from recon.camera import Camera, CameraSet, project
+from recon.camera import Camera, CameraSet
+from recon.projection import project
 
 log = logging.getLogger(__name__)
 

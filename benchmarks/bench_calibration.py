@@ -40,7 +40,8 @@ import scipy
 
 from recon.calibration.extrinsics import ArenaFrame
 from recon.calibration.solve import BoardObservations, arena_frame_for_floor_view, calibrate
-from recon.camera import Camera, CameraSet, look_at, project
+from recon.camera import Camera, CameraSet, look_at
+from recon.projection import project
 from recon.rotations import rotation_matrix_from_rvec
 
 IMAGE_SIZE = (1280, 1024)

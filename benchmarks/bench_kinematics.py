@@ -22,9 +22,10 @@ from collections.abc import Callable
 
 import torch
 
-from recon.camera import CameraSet, look_at, project_torch
+from recon.camera import CameraSet, look_at
 from recon.kinematics import KinematicTree, PoseGeometry
 from recon.latent import PoseSpace
+from recon.projection import project_torch
 from recon.skeleton import load_skeleton
 
 SIZES = (100, 200, 1000, 10000)

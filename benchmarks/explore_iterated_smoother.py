@@ -120,7 +120,7 @@ def main() -> None:
     if not bench.DATA.exists():
         print(f"skipped: {bench.DATA} not found")
         return
-    from recon.camera import project
+    from recon.projection import project
 
     torch.set_num_threads(2)
     run, start, stop = SEQUENCES[args.run]

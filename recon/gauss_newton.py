@@ -4,7 +4,7 @@ The variables are a few global ones (skeleton: lengths and marker offsets) and o
 frame (root and free rotations); each frame's residuals depend only on its own block and
 the globals. The normal equations therefore have the bundle-adjustment arrow structure and
 are solved through the Schur complement: F small (P x P) frame solves plus one global solve.
-The Jacobian is analytic (:mod:`recon.jacobians`, :func:`recon.camera.project_with_jacobian_torch`).
+The Jacobian is analytic (:mod:`recon.jacobians`, :func:`recon.projection.project_with_jacobian_torch`).
 
 Bounds are handled by projection: a variable on a bound whose gradient pushes outward is held
 fixed for the step, and every trial point is clipped into the box.
@@ -20,8 +20,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from recon.camera import CameraSet, project_torch, project_with_jacobian_torch
+from recon.camera import CameraSet
 from recon.jacobians import MarkerJacobian
+from recon.projection import project_torch, project_with_jacobian_torch
 from recon.skeleton import Skeleton
 
 log = logging.getLogger(__name__)

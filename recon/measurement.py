@@ -15,10 +15,11 @@ from functools import cached_property
 import numpy as np
 import torch
 
-from recon.camera import CameraSet, CameraTensors, project_torch
+from recon.camera import CameraSet, CameraTensors
 from recon.compiled_measurement import CompiledMeasurement, MeasurementTables, compiled_measurement
 from recon.kinematics import KinematicTree, PoseGeometry
 from recon.latent import PoseSpace
+from recon.projection import project_torch
 
 F64 = torch.float64
 

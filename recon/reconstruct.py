@@ -39,11 +39,12 @@ import numpy as np
 import torch
 
 from lab.errors import InputDataError, LabError
-from recon.camera import CameraSet, project
+from recon.camera import CameraSet
 from recon.em import EMOptions, expectation_maximisation
 from recon.latent import PoseSpace
 from recon.measurement import MarkerObservationModel
 from recon.posefit import PoseFitOptions, fit_poses
+from recon.projection import project
 from recon.skeleton import Skeleton
 from recon.triangulation import triangulate
 from recon.unscented import NoiseParameters, cubature_points, robust_cholesky, symmetrise

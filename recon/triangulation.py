@@ -1,6 +1,6 @@
 """Multi-view linear (DLT) triangulation with per-camera weights and missing observations.
 
-Each observation is first undistorted exactly (:func:`recon.camera.undistort_points`);
+Each observation is first undistorted exactly (:func:`recon.projection.undistort_points`);
 every camera then contributes the two DLT rows ``x P3 - P1`` and ``y P3 - P2`` in
 normalised coordinates, scaled by its weight (e.g. a detector confidence). A NaN
 observation, a failed undistortion, or a weight of 0 or NaN removes the camera's rows.
@@ -19,7 +19,8 @@ import numpy as np
 import numpy.typing as npt
 
 from lab.errors import InputDataError, NumericalError
-from recon.camera import CameraSet, project, undistort_points
+from recon.camera import CameraSet
+from recon.projection import project, undistort_points
 
 logger = logging.getLogger(__name__)
 

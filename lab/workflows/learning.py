@@ -88,8 +88,8 @@ def fit_session_poses(session_path: str | os.PathLike[str], *, detections_run: s
     ``fitted``, with ``method = "joint angle model (per-frame fit)"``.
     """
     from detect.session_io import read_detections
-    from recon.camera import project
     from recon.posefit import PoseFitOptions, fit_poses
+    from recon.projection import project
     from recon.session_io import read_learned_skeleton
     from recon.skeleton import Skeleton as _Skeleton
 

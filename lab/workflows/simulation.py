@@ -43,7 +43,7 @@ from lab import __version__
 from lab.errors import ConfigError, SessionError
 from lab.rig import Rig
 from lab.session import Session
-from recon.camera import CameraSet, look_at, project
+from recon.camera import CameraSet, look_at
 from recon.motion import (
     BEHAVIOURS,
     SimulatedMotion,
@@ -51,6 +51,7 @@ from recon.motion import (
     missing_for_motion,
     simulate_motion,
 )
+from recon.projection import project
 from recon.session_io import write_calibration, write_ground_truth
 from recon.skeleton import Skeleton, load_rig_skeleton
 

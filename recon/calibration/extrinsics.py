@@ -20,7 +20,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from lab.errors import InputDataError
-from recon.camera import Camera, CameraSet, project
+from recon.camera import Camera, CameraSet
+from recon.projection import project
 from recon.rotations import rotation_matrix_from_rvec, rvec_from_rotation_matrix
 
 logger = logging.getLogger(__name__)

@@ -1,7 +1,7 @@
 """Synthetic images of a ChArUco board seen through a known camera, and random board poses.
 
 Rendering is by inverse mapping: every image pixel is undistorted to a ray with the
-camera's own model (:func:`recon.camera.undistort_points`), the ray is intersected with the
+camera's own model (:func:`recon.projection.undistort_points`), the ray is intersected with the
 board plane, and the board's area-anti-aliased reflectance texture
 (:meth:`recon.calibration.board.CharucoBoard.reflectance`) is sampled there. Each pixel
 averages ``supersampling**2`` such samples spread evenly over its area (a box filter, as a
@@ -9,7 +9,7 @@ sensor pixel integrates light), then optional Gaussian blur and noise follow.
 
 Conventions: image coordinates in px with the origin at the centre of the top-left pixel
 (pixel ``(col, row)`` covers ``[col - 0.5, col + 0.5] x [row - 0.5, row + 0.5]``), so a board
-corner rendered here is found by OpenCV exactly where :func:`recon.camera.project` puts it.
+corner rendered here is found by OpenCV exactly where :func:`recon.projection.project` puts it.
 Board poses map the board frame (see :mod:`recon.calibration.board`) to the world frame:
 ``X_world = rotation @ X_board + translation_mm``, mm.
 """
@@ -27,7 +27,8 @@ from scipy.interpolate import RectBivariateSpline
 
 from lab.errors import InputDataError
 from recon.calibration.board import CharucoBoard
-from recon.camera import Camera, CameraSet, project, undistort_points
+from recon.camera import Camera, CameraSet
+from recon.projection import project, undistort_points
 from recon.rotations import rotation_matrix_from_rvec
 
 logger = logging.getLogger(__name__)
@@ -37,7 +38,7 @@ __all__ = ["BoardPose", "random_board_poses", "render_board_view"]
 #: Spacing (px) of the grid on which pixels are undistorted exactly before bicubic spline
 #: interpolation to every sample; the interpolation error is below 1e-5 px for real lenses.
 _UNDISTORT_GRID_PX = 8
-#: Points per call of :func:`recon.camera.undistort_points` (torch's intra-op threads make
+#: Points per call of :func:`recon.projection.undistort_points` (torch's intra-op threads make
 #: much larger calls many times slower per point on a busy machine).
 _UNDISTORT_CHUNK = 8192
 
@@ -97,7 +98,7 @@ class _Undistorter:
 
 
 def _undistort_chunked(uv_px: np.ndarray, camera: Camera) -> np.ndarray:
-    """:func:`recon.camera.undistort_points` of (..., xy) px in blocks of
+    """:func:`recon.projection.undistort_points` of (..., xy) px in blocks of
     :data:`_UNDISTORT_CHUNK` points (large single calls can be much slower per point)."""
     flat = uv_px.reshape(-1, 2)
     parts = [undistort_points(flat[start:start + _UNDISTORT_CHUNK], camera)

@@ -26,7 +26,8 @@ from lab.workflows.board_recording import FLOOR_VIEW, FLOOR_VIEWS, simulate_boar
 from lab.workflows.calibration import detect_board
 from lab.workflows.simulation import cameras_from_rig
 from recon.calibration.session_io import read_board_detections
-from recon.camera import CameraSet, project
+from recon.camera import CameraSet
+from recon.projection import project
 from recon.session_io import read_calibration
 from recon.triangulation import triangulate
 

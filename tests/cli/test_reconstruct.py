@@ -16,8 +16,8 @@ from detect.session_io import read_detections, write_detections
 from lab.cli.main import run
 from lab.errors import NumericalError
 from lab.session import Session
-from recon.camera import project
 from recon.learn import LearnedSkeleton
+from recon.projection import project
 from recon.reconstruction_io import read_reconstruction
 from recon.session_io import read_calibration, write_learned_skeleton
 from recon.skeleton import Skeleton, load_skeleton

@@ -9,12 +9,13 @@ import numpy as np
 import pytest
 import torch
 
-import recon.camera as camera_module
 import recon.kinematics as kinematics_module
 import recon.latent as latent_module
-from recon.camera import CameraSet, distort_normalised_torch, look_at, project_torch
+import recon.projection as projection_module
+from recon.camera import CameraSet, look_at
 from recon.kinematics import KinematicTree, PoseGeometry
 from recon.latent import PoseSpace
+from recon.projection import distort_normalised_torch, project_torch
 from recon.rotations import rotation_matrix_along, rotation_matrix_from_rvec_torch
 from recon.skeleton import Skeleton, load_skeleton
 
@@ -134,7 +135,7 @@ def test_projection_chunks_and_masks(cameras: CameraSet, monkeypatch) -> None:
     for result in (whole, graph):
         assert torch.equal(torch.isnan(result.uv_px), behind[..., None].expand(-1, -1, -1, 2))
     torch.testing.assert_close(graph.uv_px.detach(), whole.uv_px, rtol=1e-15, atol=1e-12, equal_nan=True)
-    monkeypatch.setattr(camera_module, "_PROJECTION_CHUNK", 3)
+    monkeypatch.setattr(projection_module, "_PROJECTION_CHUNK", 3)
     chunked = project_torch(points, cameras)
     torch.testing.assert_close(chunked.uv_px, whole.uv_px, rtol=0, atol=0, equal_nan=True)
     torch.testing.assert_close(chunked.depth_mm, whole.depth_mm, rtol=0, atol=0, equal_nan=True)
@@ -145,7 +146,7 @@ def test_projection_chunks_and_masks(cameras: CameraSet, monkeypatch) -> None:
 
 
 def test_projection_gradients_behind_a_camera_are_zero(cameras: CameraSet, monkeypatch) -> None:
-    monkeypatch.setattr(camera_module, "_PROJECTION_CHUNK", 2)
+    monkeypatch.setattr(projection_module, "_PROJECTION_CHUNK", 2)
     tensors = cameras.to_torch()
     points = torch.randn(5, 3, generator=torch.Generator().manual_seed(7), dtype=F64) * 200
     points[1] = torch.tensor(cameras.centres_mm[2]) - 50 * torch.tensor(cameras.rotation[2, 2])

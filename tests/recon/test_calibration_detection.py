@@ -16,7 +16,8 @@ from recon.calibration.detection import (
     detect_many,
 )
 from recon.calibration.render import BoardPose, random_board_poses, render_board_view
-from recon.camera import Camera, look_at, project
+from recon.camera import Camera, look_at
+from recon.projection import project
 
 DISTORTION = (-0.2, 0.1, 1e-3, -2e-3, 0.0)
 

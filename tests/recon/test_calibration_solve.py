@@ -23,7 +23,8 @@ from recon.calibration.solve import (
     calibrate,
     preflight,
 )
-from recon.camera import CameraSet, look_at, project
+from recon.camera import CameraSet, look_at
+from recon.projection import project
 from recon.rotations import rotation_matrix_from_rvec, rvec_from_rotation_matrix
 
 IMAGE_SIZE = (1280, 1024)

@@ -1,4 +1,4 @@
-"""Tests of recon.camera against OpenCV and analytic camera layouts."""
+"""Tests of recon.camera and recon.projection against OpenCV and analytic camera layouts."""
 
 from __future__ import annotations
 
@@ -11,10 +11,8 @@ import pytest
 import torch
 
 from lab.errors import InputDataError
-from recon.camera import (
-    Camera,
-    CameraSet,
-    look_at,
+from recon.camera import Camera, CameraSet, look_at
+from recon.projection import (
     project,
     project_torch,
     radial_fold_radius_squared,
@@ -247,7 +245,7 @@ def test_undistort_flags_pixels_beyond_the_distortion_fold(caplog: pytest.LogCap
                            distortion=(-0.4, 0, 0, 0, 0))
     assert radial_fold_radius_squared(camera.distortion) == pytest.approx(1 / 1.2, rel=1e-12)
     pixels = np.array([[640 + 800.0, 512], [640 + 500.0, 512], [np.nan, np.nan]])
-    with caplog.at_level(logging.WARNING, logger="recon.camera"):
+    with caplog.at_level(logging.WARNING, logger="recon.projection"):
         result = undistort_points(pixels, camera)
     assert np.all(np.isnan(result[0])) and np.all(np.isnan(result[2]))
     x = result[1, 0]
@@ -264,7 +262,7 @@ def test_undistort_rejects_solutions_past_the_fold_even_where_the_map_rises_agai
     camera = Camera.create("wavy", fx=1000, fy=1000, cx=640, cy=512, image_size=IMAGE_SIZE,
                            rvec=(0, 0, 0), translation_mm=(0, 0, 0),
                            distortion=(-0.6, 0, 0, 0, 0.1))
-    with caplog.at_level(logging.WARNING, logger="recon.camera"):
+    with caplog.at_level(logging.WARNING, logger="recon.projection"):
         result = undistort_points([[640 + 700.0, 512], [640 + 400.0, 512]], camera)
     assert np.all(np.isnan(result[0])) and "wavy" in caplog.text
     x = result[1, 0]
@@ -273,7 +271,7 @@ def test_undistort_rejects_solutions_past_the_fold_even_where_the_map_rises_agai
 
 
 def test_analytic_distortion_jacobian_matches_autograd() -> None:
-    from recon.camera import _distortion_jacobian, distort_normalised_torch
+    from recon.projection import _distortion_jacobian, distort_normalised_torch
 
     distortion = torch.tensor([-0.4, 0.2, 3e-2, -2e-2, -0.05], dtype=torch.float64)
     points = torch.tensor(np.random.default_rng(21).uniform(-0.8, 0.8, (20, 2)))
@@ -289,7 +287,7 @@ def test_analytic_distortion_jacobian_matches_autograd() -> None:
 def test_undistort_flags_non_convergence(caplog: pytest.LogCaptureFixture) -> None:
     camera = random_camera(np.random.default_rng(18), "cam")
     pixels = np.array([[100.0, 100.0]])
-    with caplog.at_level(logging.WARNING, logger="recon.camera"):
+    with caplog.at_level(logging.WARNING, logger="recon.projection"):
         result = undistort_points(pixels, camera, max_iterations=1)
     assert np.all(np.isnan(result)) and "cam" in caplog.text
 

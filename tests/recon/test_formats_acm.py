@@ -10,9 +10,10 @@ import pytest
 import torch
 
 from lab.errors import InputDataError
-from recon.camera import CameraSet, look_at, project
+from recon.camera import CameraSet, look_at
 from recon.formats.acm import read_acm_calibration, read_acm_skeleton_fit
 from recon.kinematics import KinematicTree
+from recon.projection import project
 from recon.rotations import rotation_matrix_from_rvec, rvec_from_rotation_matrix
 from recon.skeleton import Skeleton, load_skeleton
 

@@ -17,7 +17,7 @@ import pytest
 
 from lab.errors import InputDataError
 from lab.safe_pickle import load_npy
-from recon.camera import CameraSet, look_at, project
+from recon.camera import CameraSet, look_at
 from recon.formats.acm import read_acm_calibration
 from recon.formats.acm_export import acm_calibration_dicts, write_acm_calibration
 from recon.formats.anipose import (
@@ -31,6 +31,7 @@ from recon.formats.opencv_yaml import (
     read_opencv_intrinsics,
     write_opencv_calibration,
 )
+from recon.projection import project
 from recon.rotations import rotation_matrix_from_rvec
 
 ROOT = Path(__file__).resolve().parents[2]

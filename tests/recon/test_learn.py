@@ -13,10 +13,11 @@ from detect.session_io import read_labels
 from lab.cli.main import run
 from lab.errors import InputDataError
 from lab.session import Session
-from recon.camera import CameraSet, look_at, project_torch, project_with_jacobian_torch
+from recon.camera import CameraSet, look_at
 from recon.jacobians import MarkerJacobian
 from recon.kinematics import KinematicTree
 from recon.learn import LearningOptions, ResidualStatistics, learn_skeleton
+from recon.projection import project_torch, project_with_jacobian_torch
 from recon.session_io import read_calibration
 from recon.skeleton import load_skeleton
 

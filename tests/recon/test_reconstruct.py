@@ -158,5 +158,5 @@ def test_selected_measurement_entries_match_the_full_observation_vector(simulate
         full = model(z).reshape(5, *model.observation_shape)
         uv = model.to_pixels(full)
         _, markers = model.geometry(z)
-    from recon.camera import project
+    from recon.projection import project
     np.testing.assert_allclose(uv.numpy(), project(markers.numpy(), cameras).transpose(0, 2, 1, 3), atol=1e-9)

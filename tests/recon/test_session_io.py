@@ -10,7 +10,8 @@ import pytest
 
 from lab.errors import MissingDataError
 from lab.session import Session
-from recon.camera import CameraSet, look_at, project
+from recon.camera import CameraSet, look_at
+from recon.projection import project
 from recon.session_io import read_calibration, write_calibration
 
 

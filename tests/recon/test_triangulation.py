@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from lab.errors import InputDataError
-from recon.camera import CameraSet, look_at, project
+from recon.camera import CameraSet, look_at
+from recon.projection import project
 from recon.triangulation import conditioning_transform, reprojection_errors, triangulate
 
 ARENA_MM = (800.0, 1050.0)  # floor, centred on the world origin, z up
