@@ -20,7 +20,9 @@ and against time since the last detection, velocity/acceleration tails, bone-ang
 
 real: the published rig's table_2 DeepLabCut sequences with the skeleton learned from
 table_2's manual labels; reprojection error against confident detections, and the
-leave-one-camera-out error of camera 0 (cam1), for the ACM and the naive skeleton.
+leave-one-camera-out error of camera 0 (cam1), for the ACM and the naive skeleton; each
+median and p95 with a 95 % interval from resampling the frames (how much the figure would
+move on another stretch of the same behaviour).
 
 sensitivity: the real figures of 81600-82400 at dt = 5 with several equally well fitting
 learned skeletons, and after a fixed number of EM iterations.
@@ -323,11 +325,30 @@ def _real_one(session: Path, run: str, start: int, stop: int, step: int, variant
     error = np.linalg.norm(result.reprojected_px - uv, axis=-1)                              # (T, C, M)
     cams = [leave_out] if leave_out is not None else list(range(len(cameras)))
     e = error[:, cams][confident[:, cams]]
+    median_ci, p95_ci = _frame_bootstrap([error[t, cams][confident[t, cams]] for t in range(len(frames))])
     seg = result.segments[0]
     return {"run": run, "step": step, "frames": len(frames), "variant": variant, "left_out": leave_out,
             "wall_s": wall, "em_iterations": seg.iterations,
             "ms_per_step_iteration": wall / (len(frames) * (seg.iterations + 1)) * 1e3,
-            "median_px": float(np.nanmedian(e)), "p95_px": float(np.nanpercentile(e, 95)), "points": int(e.size)}
+            "median_px": float(np.nanmedian(e)), "p95_px": float(np.nanpercentile(e, 95)), "points": int(e.size),
+            "median_ci95_px": median_ci, "p95_ci95_px": p95_ci}
+
+
+def _frame_bootstrap(per_frame: list[np.ndarray], draws: int = 2000, seed: int = 0
+                     ) -> tuple[list[float], list[float]]:
+    """95 % intervals of the median and p95 of the pooled errors when the frames are resampled
+    with replacement (errors within a frame are correlated, so frames are the unit)."""
+    rng = np.random.default_rng(seed)
+    sizes = np.array([len(v) for v in per_frame])
+    pooled = np.concatenate(per_frame)
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    statistics = np.empty((draws, 2))
+    for k in range(draws):
+        pick = rng.integers(0, len(per_frame), len(per_frame))
+        values = pooled[np.concatenate([np.arange(starts[i], starts[i] + sizes[i]) for i in pick])]
+        statistics[k] = np.median(values), np.percentile(values, 95)
+    low, high = np.percentile(statistics, [2.5, 97.5], axis=0)
+    return [float(low[0]), float(high[0])], [float(low[1]), float(high[1])]
 
 
 def real(args: argparse.Namespace) -> None:
