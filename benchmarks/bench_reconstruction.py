@@ -21,8 +21,8 @@ and against time since the last detection, velocity/acceleration tails, bone-ang
 real: the published rig's table_2 DeepLabCut sequences with the skeleton learned from
 table_2's manual labels; reprojection error against confident detections, and the
 leave-one-camera-out error of camera 0 (cam1), for the ACM and the naive skeleton; each
-median and p95 with a 95 % interval from resampling the frames (how much the figure would
-move on another stretch of the same behaviour).
+median and p95 with a 95 % interval from a moving-block bootstrap over the frames (blocks of
+one second): a rough guide to how much the figure depends on which frames it pools.
 
 sensitivity: the real figures of 81600-82400 at dt = 5 with several equally well fitting
 learned skeletons, and after a fixed number of EM iterations.
@@ -52,6 +52,7 @@ DATA = ROOT.parent / "shared" / "data" / "acm-rig-20210511"
 LAB = [sys.executable, "-m", "lab.cli.main", "-q"]
 VARIANTS = ("acm", "temporal", "joint-angle", "naive", "surface")
 RATE_HZ = 100.0
+BOOTSTRAP_BLOCK_FRAMES = 100  # one second of the real rig's 100 Hz recording
 
 
 # ------------------------------------------------------------------------------------- helpers
@@ -325,7 +326,8 @@ def _real_one(session: Path, run: str, start: int, stop: int, step: int, variant
     error = np.linalg.norm(result.reprojected_px - uv, axis=-1)                              # (T, C, M)
     cams = [leave_out] if leave_out is not None else list(range(len(cameras)))
     e = error[:, cams][confident[:, cams]]
-    median_ci, p95_ci = _frame_bootstrap([error[t, cams][confident[t, cams]] for t in range(len(frames))])
+    median_ci, p95_ci = _block_bootstrap([error[t, cams][confident[t, cams]] for t in range(len(frames))],
+                                         block=max(1, round(BOOTSTRAP_BLOCK_FRAMES / step)))
     seg = result.segments[0]
     return {"run": run, "step": step, "frames": len(frames), "variant": variant, "left_out": leave_out,
             "wall_s": wall, "em_iterations": seg.iterations,
@@ -334,20 +336,28 @@ def _real_one(session: Path, run: str, start: int, stop: int, step: int, variant
             "median_ci95_px": median_ci, "p95_ci95_px": p95_ci}
 
 
-def _frame_bootstrap(per_frame: list[np.ndarray], draws: int = 2000, seed: int = 0
+def _block_bootstrap(per_frame: list[np.ndarray], block: int, draws: int = 2000, seed: int = 0
                      ) -> tuple[list[float], list[float]]:
-    """95 % intervals of the median and p95 of the pooled errors when the frames are resampled
-    with replacement (errors within a frame are correlated, so frames are the unit)."""
-    rng = np.random.default_rng(seed)
+    """95 % intervals of the median and p95 of the pooled errors under a circular moving-block
+    bootstrap over the frames: runs of ``block`` consecutive frames are resampled with
+    replacement, so errors that persist over nearby frames (a smoothed track, a bias held for
+    a stride) stay together. NaN errors are ignored."""
+    per_frame = [v[np.isfinite(v)] for v in per_frame]
+    count = len(per_frame)
     sizes = np.array([len(v) for v in per_frame])
+    if count == 0 or sizes.sum() == 0:
+        return [math.nan, math.nan], [math.nan, math.nan]
     pooled = np.concatenate(per_frame)
     starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
-    statistics = np.empty((draws, 2))
+    block = max(1, min(block, count))
+    rng = np.random.default_rng(seed)
+    resampled = np.empty((draws, 2))
     for k in range(draws):
-        pick = rng.integers(0, len(per_frame), len(per_frame))
-        values = pooled[np.concatenate([np.arange(starts[i], starts[i] + sizes[i]) for i in pick])]
-        statistics[k] = np.median(values), np.percentile(values, 95)
-    low, high = np.percentile(statistics, [2.5, 97.5], axis=0)
+        first = rng.integers(0, count, -(-count // block))
+        frames = ((first[:, None] + np.arange(block)[None, :]) % count).reshape(-1)[:count]
+        values = pooled[np.concatenate([np.arange(starts[i], starts[i] + sizes[i]) for i in frames])]
+        resampled[k] = (np.median(values), np.percentile(values, 95)) if values.size else (math.nan, math.nan)
+    low, high = np.nanpercentile(resampled, [2.5, 97.5], axis=0)
     return [float(low[0]), float(high[0])], [float(low[1]), float(high[1])]
 
 

@@ -188,6 +188,19 @@ class LabelNoise:
     mislabel_min_px: float = 15.0
     mislabel_max_px: float = 40.0
 
+    def __post_init__(self) -> None:
+        for name in ("omission", "heavy_tail_fraction", "mislabel_fraction"):
+            value = getattr(self, name)
+            if not 0.0 <= value <= 1.0:
+                raise ValueError(f"label noise: {name} must be a probability in [0, 1], got {value!r}")
+        for name in ("sigma_px", "heavy_tail_sigma_px", "mislabel_min_px"):
+            value = getattr(self, name)
+            if not value >= 0.0:
+                raise ValueError(f"label noise: {name} must be >= 0 px, got {value!r}")
+        if not self.mislabel_max_px >= self.mislabel_min_px:
+            raise ValueError(f"label noise: mislabel_max_px ({self.mislabel_max_px!r}) must be >= "
+                             f"mislabel_min_px ({self.mislabel_min_px!r})")
+
     @classmethod
     def realistic(cls) -> LabelNoise:
         """A labeller whose errors look like the residuals of real manual labels.
@@ -241,6 +254,7 @@ def simulate_labels(true_uv: np.ndarray, visible: np.ndarray, rng: np.random.Gen
     if noise.mislabel_fraction > 0:
         wrong = rng.random(visible.shape) < noise.mislabel_fraction
         angle = rng.uniform(0.0, 2.0 * np.pi, visible.shape)
-        distance = np.where(wrong, rng.uniform(noise.mislabel_min_px, noise.mislabel_max_px, visible.shape), 0.0)
+        far = rng.uniform(noise.mislabel_min_px, noise.mislabel_max_px, visible.shape)
+        distance = np.where(wrong, far, 0.0)
         uv = uv + np.stack([distance * np.cos(angle), distance * np.sin(angle)], axis=-1)
     return np.where(labelled[..., None], uv, np.nan)

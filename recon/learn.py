@@ -54,7 +54,8 @@ Progress = Callable[[str, int, float], None]
 
 @dataclass(frozen=True)
 class LearningOptions:
-    """Optimiser settings (the defaults are the reference implementation's, acm-model.md 5).
+    """Optimiser settings (acm-model.md 5; where a default differs from the reference
+    implementation's, the attribute says why).
 
     Attributes
     ----------
@@ -65,9 +66,11 @@ class LearningOptions:
         L-BFGS-B's own bookkeeping then costs ~0.1 s per iteration, more than the objective,
         so the default is 20 (the preconditioning below keeps the iteration count low).
     stall_window, stall_gain_px
-        The L-BFGS-B stage also stops when the RMS error fell by less than ``stall_gain_px``
-        over the last ``stall_window`` iterations (0 disables this): the reference's ftol
-        keeps polishing the fourth decimal of the error for thousands of iterations.
+        The L-BFGS-B stage also stops when the square root of its objective (the RMS error
+        under "mse"; the root of the mean soft-L1 loss, px, under "soft_l1") fell by less than
+        ``stall_gain_px`` over the last ``stall_window`` iterations (0 disables this): the
+        reference's ftol keeps polishing the fourth decimal of the error for thousands of
+        iterations.
     precondition
         Rescale every variable by the norm of its Jacobian column at the start of each stage
         (Jacobi preconditioning), so that a unit step moves the projections about equally
@@ -79,8 +82,9 @@ class LearningOptions:
         fresh start of the poses on the learned skeleton).
     cycles
         Rounds of (fresh starts of every frame's pose, L-BFGS-B polish); the second round
-        frees frames that the first polish left in a poor local minimum (table_2: RMS error
-        3.741 -> 3.726 px, median 2.008 -> 1.998 px; a third and fourth round gain < 0.003 px).
+        frees frames that the first polish left in a poor local minimum (table_2 under "mse":
+        RMS error 3.741 -> 3.726 px, median 2.008 -> 1.998 px; a third and fourth round gain
+        < 0.003 px).
     loss
         Objective of the final L-BFGS-B polish (the Levenberg-Marquardt stages before it
         always minimise the mean squared error):
@@ -363,6 +367,9 @@ def learn_skeleton(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarray, u
     _check_inputs(skeleton, cameras, uv)
     length_bounds = skeleton.length_bounds(species, weight_g)
     offset_bounds = skeleton.offset_bounds(weight_g)
+    if options.loss not in ("mse", "soft_l1") or not options.loss_scale_px > 0:
+        raise ValueError(f"loss must be 'mse' or 'soft_l1' with loss_scale_px > 0, got {options.loss!r}, "
+                         f"{options.loss_scale_px!r}")
     if not options.initial_length_scale > 0:
         raise ValueError(f"initial_length_scale must be > 0, got {options.initial_length_scale!r}")
     typical = np.clip(skeleton.typical_lengths(species, weight_g) * options.initial_length_scale,
@@ -445,7 +452,8 @@ def learn_skeleton(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarray, u
                                                       "maxcor": options.maxcor, "maxls": options.maxls,
                                                       "maxiter": max_iterations,
                                                       "maxfun": 20 * max_iterations})
-        log.info("%s: %d L-BFGS-B iterations, RMS error %.3f px (%s)", stage, result.nit,
+        log.info("%s: %d L-BFGS-B iterations, %s %.3f px (%s)", stage, result.nit,
+                 "RMS error" if objective.soft_l1_px == 0 else "root of the mean soft-L1 loss",
                  math.sqrt(result.fun), result.message)
         result.x = result.x * scale
         return result
@@ -490,9 +498,6 @@ def learn_skeleton(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarray, u
         x = lm("poses", x0, False, options.pose_iterations)
         x = lm("skeleton", x, True, options.joint_iterations)
         x = restart_poses(x)
-    if options.loss not in ("mse", "soft_l1") or not options.loss_scale_px > 0:
-        raise ValueError(f"loss must be 'mse' or 'soft_l1' with loss_scale_px > 0, got {options.loss!r}, "
-                         f"{options.loss_scale_px!r}")
     if options.loss == "soft_l1":
         objective.soft_l1_px = options.loss_scale_px
     final = lbfgsb("polish", x, options.max_iterations)

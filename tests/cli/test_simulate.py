@@ -103,6 +103,25 @@ def test_same_seed_same_session_other_seed_other_animal(tmp_path: Path, session_
                                c.read_array("/ground_truth/sim/group_lengths").data)
 
 
+def test_realistic_labeller_changes_only_the_labels(tmp_path: Path, session_path: Path,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "realistic.h5"
+    assert run(["-q", "simulate", "--rig", str(SIM_RIG), "-n", "400", "--labels", "50", "--seed", "3",
+                "--label-noise", "realistic", "--out", str(out)]) == 0
+    with Session.open(session_path) as gaussian, Session.open(out) as realistic:
+        for path in ("/detection/sim/uv", "/ground_truth/sim/joints"):
+            np.testing.assert_array_equal(gaussian.read_array(path).data, realistic.read_array(path).data)
+        a = gaussian.read_array("/labels/sim/uv").data
+        b = realistic.read_array("/labels/sim/uv").data
+        assert realistic.provenance()[-1]["parameters"]["label_noise"]["mislabel_fraction"] == 0.01
+    both = np.isfinite(a[..., 0]) & np.isfinite(b[..., 0])
+    moved = np.linalg.norm(a - b, axis=-1)[both]
+    # 1 % clicked 15-40 px away, and 6 px labels beyond 15 px now and then; a 0.8 / 1.5 px pair never
+    assert 0.008 < (moved > 15).mean() < 0.02
+    assert run(["simulate", "--out", str(tmp_path / "x.h5"), "--label-noise", "sloppy"]) == 2
+    assert "--label-noise" in capsys.readouterr().err
+
+
 def test_existing_session_is_kept_without_overwrite(tmp_path: Path, session_path: Path,
                                                     capsys: pytest.CaptureFixture[str]) -> None:
     target = tmp_path / "keep.h5"

@@ -92,6 +92,21 @@ def test_realistic_labeller_has_heavy_tails_and_wrong_spots() -> None:
     assert LabelNoise.named("gaussian") == LabelNoise()
     with pytest.raises(ValueError, match="label noise"):
         LabelNoise.named("sloppy")
+    for bad in ({"mislabel_fraction": 1.5}, {"sigma_px": -1.0}, {"mislabel_min_px": 50.0},
+                {"omission": float("nan")}):
+        with pytest.raises(ValueError, match="label noise: "):
+            LabelNoise(**bad)
+
+
+def test_default_labeller_is_the_plain_gaussian_one() -> None:
+    """The default draws exactly what a 0.8 px Gaussian labeller with 5 % omissions draws from
+    the same generator: sessions simulated before the realistic labeller existed do not change."""
+    uv, front = _scene(T=200, M=3)
+    labels = simulate_labels(uv, front, np.random.default_rng(9))
+    rng = np.random.default_rng(9)
+    labelled = front & (rng.random(front.shape) >= 0.05)
+    expected = np.where(labelled[..., None], uv + rng.normal(size=uv.shape) * 0.8, np.nan)
+    np.testing.assert_array_equal(labels, expected)
 
 
 def test_observation_types_reject_bad_input() -> None:
