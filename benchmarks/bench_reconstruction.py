@@ -16,7 +16,9 @@ goes.
 accuracy: simulated rigs with ground truth (seeds x frames; detector noise, occlusions,
 confident outliers), skeleton learned from 200 simulated labelled frames, each variant
 reconstructed from the same detections; joint errors, errors where markers were undetected
-and against time since the last detection, velocity/acceleration tails, bone-angle errors.
+and against time since the last detection, velocity/acceleration tails, bone-angle errors,
+how often the truth lies within +-2 posterior SDs (overall and per joint group); and the ACM
+once more with the true skeleton, to separate the learned skeleton's error.
 
 real: the published rig's table_2 DeepLabCut sequences with the skeleton learned from
 table_2's manual labels; reprojection error against confident detections, and the
@@ -52,6 +54,13 @@ DATA = ROOT.parent / "shared" / "data" / "acm-rig-20210511"
 LAB = [sys.executable, "-m", "lab.cli.main", "-q"]
 VARIANTS = ("acm", "temporal", "joint-angle", "naive", "surface")
 RATE_HZ = 100.0
+#: joint groups for the calibration of the posterior SDs, by joint-name prefix
+JOINT_GROUPS = {"head_spine": ("head", "spine"), "tail": ("tail",),
+                "forelimbs": ("shoulder", "elbow", "wrist", "finger"),
+                "hindlimbs": ("hip", "knee", "ankle", "paw", "toe")}
+#: the ACM once more with the simulated animal's TRUE bone lengths and marker offsets: what the
+#: learned skeleton's own error adds to the reconstruction error and to the SDs' miscalibration
+TRUE_SKELETON_ROW = "acm-true-skeleton"
 BOOTSTRAP_BLOCK_FRAMES = 100  # one second of the real rig's 100 Hz recording
 
 
@@ -225,6 +234,9 @@ def _metrics(skeleton, result, truth, valid) -> dict:
         if np.isfinite(result.joint_std).any():
             z = (result.joints - truth["joints"]) / result.joint_std
             out["joint_error_within_2sd_fraction"] = float(np.nanmean(np.abs(z) < 2))
+            for group, prefixes in JOINT_GROUPS.items():
+                index = [j for j, name in enumerate(skeleton.joint_names) if name.startswith(prefixes)]
+                out[f"joint_error_within_2sd_fraction_{group}"] = float(np.nanmean(np.abs(z[:, index]) < 2))
     return out
 
 
@@ -252,6 +264,13 @@ def _accuracy_one(frames: int, seed: int) -> list[dict]:
                "em_iterations": result.segments[0].iterations}
         row.update(_metrics(skeleton, result, truth, valid))
         rows.append(row)
+    started = time.perf_counter()
+    result = reconstruct(skeleton, cameras, det.frames, det.uv, det.confidence, truth["group_lengths"],
+                         truth["marker_offsets"], options=ReconstructionOptions(variant="acm"))
+    row = {"seed": seed, "frames": frames, "variant": TRUE_SKELETON_ROW, "wall_s": time.perf_counter() - started,
+           "em_iterations": result.segments[0].iterations}
+    row.update(_metrics(skeleton, result, truth, valid))
+    rows.append(row)
     return rows
 
 
@@ -270,7 +289,7 @@ def accuracy(args: argparse.Namespace) -> None:
                 print(line, flush=True)
     keys = [k for k in rows[0] if k not in ("seed", "frames", "variant")]
     print("\nmedian over seeds:")
-    for variant in VARIANTS:
+    for variant in (*VARIANTS, TRUE_SKELETON_ROW):
         sel = [r for r in rows if r["variant"] == variant]
         summary = {k: statistics.median(r.get(k, math.nan) for r in sel) for k in keys
                    if all(isinstance(r.get(k), (int, float)) for r in sel)}

@@ -114,7 +114,9 @@ class SegmentResult:
         per-frame variants' covariance and for the surface model.
     joints, joint_std
         (k, J, 3) mm, arena frame: forward kinematics of the state mean, and the posterior
-        standard deviation of each coordinate (NaN where not available).
+        standard deviation of each coordinate (NaN where not available). The posterior is
+        the one GIVEN the bone lengths and marker offsets passed in: the skeleton's own error
+        is not in it (``benchmarks/RESULTS.md`` measures what that leaves out).
     markers
         (k, M, 3) mm.
     rotations, rotation_std

@@ -50,7 +50,8 @@ METHODS: dict[str, str] = {
     "surface": "surface model (every marker triangulated from its confident detections, linear DLT)",
 }
 #: ``uncertainty`` attribute of the run: the temporal variants' and the others'.
-UNCERTAINTY = "cubature sigma points of the smoothing posterior through forward kinematics"
+UNCERTAINTY = ("cubature sigma points of the smoothing posterior through forward kinematics, given the "
+               "skeleton run (its own error is not included)")
 NO_UNCERTAINTY = "none (NaN): per-frame variants have no posterior"
 
 

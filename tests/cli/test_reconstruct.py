@@ -139,7 +139,8 @@ def test_the_run_holds_every_array_with_dims_and_units(acm: tuple[Path, str]) ->
         record = s.provenance()[-1]
         sim = read_detections(s, "sim")
     assert attrs["variant"] == "acm" and "temporal model" in attrs["method"]
-    assert attrs["uncertainty"] == "cubature sigma points of the smoothing posterior through forward kinematics"
+    assert attrs["uncertainty"].startswith("cubature sigma points of the smoothing posterior through forward "
+                                           "kinematics, given the skeleton run")
     assert (attrs["detections_run"], attrs["skeleton_run"], attrs["calibration_run"]) == (
         "/detection/sim", "/skeleton/truth", "/calibration/truth")
     assert attrs["confidence_threshold"] == 0.9 and attrs["step"] == 1 and attrs["stop_rule"] == "parameters"
