@@ -233,10 +233,19 @@ def _metrics(skeleton, result, truth, valid) -> dict:
         out["bone_angle_p95_deg"] = float(np.nanpercentile(angle, 95))
         if np.isfinite(result.joint_std).any():
             z = (result.joints - truth["joints"]) / result.joint_std
-            out["joint_error_within_2sd_fraction"] = float(np.nanmean(np.abs(z) < 2))
-            for group, prefixes in JOINT_GROUPS.items():
-                index = [j for j, name in enumerate(skeleton.joint_names) if name.startswith(prefixes)]
-                out[f"joint_error_within_2sd_fraction_{group}"] = float(np.nanmean(np.abs(z[:, index]) < 2))
+            for group, fraction in within_2sd_by_group(skeleton, z).items():
+                out["joint_error_within_2sd_fraction" + ("" if group == "all" else f"_{group}")] = fraction
+    return out
+
+
+def within_2sd_by_group(skeleton, z: np.ndarray) -> dict[str, float]:
+    """Share of ``|z| < 2`` over all joints ("all") and per ``JOINT_GROUPS`` group; ``z`` is
+    (frame, joint, xyz) errors in posterior SDs (a NaN counts as outside)."""
+    inside = np.abs(z) < 2
+    out = {"all": float(inside.mean())}
+    for group, prefixes in JOINT_GROUPS.items():
+        index = [j for j, name in enumerate(skeleton.joint_names) if name.startswith(prefixes)]
+        out[group] = float(inside[:, index].mean())
     return out
 
 

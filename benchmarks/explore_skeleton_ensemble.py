@@ -28,11 +28,9 @@ import bench_reconstruction as bench
 def _coverage(skeleton, mean: np.ndarray, sd: np.ndarray, truth: np.ndarray) -> dict:
     z = (mean - truth) / sd
     error = np.linalg.norm(mean - truth, axis=-1)
-    out = {"joint_median_mm": float(np.nanmedian(error)), "joint_p95_mm": float(np.nanpercentile(error, 95)),
-           "inside_2sd": float(np.nanmean(np.abs(z) < 2))}
-    for group, prefixes in bench.JOINT_GROUPS.items():
-        index = [j for j, name in enumerate(skeleton.joint_names) if name.startswith(prefixes)]
-        out[f"inside_2sd_{group}"] = float(np.nanmean(np.abs(z[:, index]) < 2))
+    out = {"joint_median_mm": float(np.nanmedian(error)), "joint_p95_mm": float(np.nanpercentile(error, 95))}
+    for group, fraction in bench.within_2sd_by_group(skeleton, z).items():
+        out["inside_2sd" + ("" if group == "all" else f"_{group}")] = fraction
     return out
 
 

@@ -48,6 +48,9 @@ ROOT_SCALE_MM = 500.0
 ROTATION_SCALE = math.pi / 2
 F64 = torch.float64
 
+#: objectives of the final polish (``LearningOptions.loss``)
+LOSSES = ("soft_l1", "mse")
+
 #: progress(stage, iteration, objective in px^2: the mean squared error; in a soft-L1 polish, that loss's mean)
 Progress = Callable[[str, int, float], None]
 
@@ -367,7 +370,7 @@ def learn_skeleton(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarray, u
     _check_inputs(skeleton, cameras, uv)
     length_bounds = skeleton.length_bounds(species, weight_g)
     offset_bounds = skeleton.offset_bounds(weight_g)
-    if options.loss not in ("mse", "soft_l1") or not options.loss_scale_px > 0:
+    if options.loss not in LOSSES or not options.loss_scale_px > 0:
         raise ValueError(f"loss must be 'mse' or 'soft_l1' with loss_scale_px > 0, got {options.loss!r}, "
                          f"{options.loss_scale_px!r}")
     if not options.initial_length_scale > 0:

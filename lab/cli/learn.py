@@ -35,10 +35,10 @@ def learn_skeleton(
     """Learn the animal's bone lengths and marker offsets (and a pose per labelled frame) from a
     session's manual labels, inside the allometric, marker and joint-limit boxes."""
     from lab.workflows.learning import learn_session_skeleton
-    from recon.learn import LearningOptions
+    from recon.learn import LOSSES, LearningOptions
 
-    if loss not in ("mse", "soft_l1"):
-        raise typer.BadParameter(f"expected 'mse' or 'soft_l1', got {loss!r}", param_hint="--loss")
+    if loss not in LOSSES:
+        raise typer.BadParameter(f"expected one of {', '.join(LOSSES)}, got {loss!r}", param_hint="--loss")
 
     err = consoles.stderr()
     with Progress(TextColumn("{task.description}"), BarColumn(bar_width=None), TextColumn("{task.fields[rms]}"),

@@ -65,8 +65,8 @@ def learn_session_skeleton(session_path: str | os.PathLike[str], *, labels_run: 
                              weight_g=animal.weight_g, options=options, progress=progress)
     parameters = {"labels": labels_path, "calibration": calibration_path, "name": name,
                   "species": animal.species, "weight_g": animal.weight_g,
-                  "max_iterations": options.max_iterations, "loss": options.loss,
-                  "loss_scale_px": options.loss_scale_px if options.loss == "soft_l1" else 0.0}
+                  "max_iterations": options.max_iterations, "loss": learned.loss,
+                  "loss_scale_px": learned.loss_scale_px}
     with Session.open(path, "r+") as session:
         with session.step("learn-skeleton", parameters) as step:
             run = write_learned_skeleton(session, name, skeleton, learned, overwrite=overwrite, attrs={
