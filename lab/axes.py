@@ -32,13 +32,14 @@ SEGMENT = "segment"  # a block of frames processed together (e.g. one EM fit of 
 VIEW = "view"  # one synchronised frame of a calibration recording (a board pose)
 OBSERVATION = "observation"  # one row of a flat table of detections (e.g. board corners)
 BYTE = "byte"  # one byte of a raw device record (e.g. the 14 MPU-9250 data registers)
+MEMBER = "member"  # one member of an ensemble (e.g. a skeleton learned on a bootstrap resample)
 
 #: Every axis name a session may use.
 AXES: frozenset[str] = frozenset(
     {
         FRAME, CAMERA, MARKER, JOINT, BONE, LENGTH_GROUP, STATE, STATE2, ITERATION,
         SAMPLE, TRIGGER, CLOCK_PAIR, RECORD, XY, XYZ, ROW, COL, COEFFICIENT, PAW, STATISTIC, BOUND, SEGMENT,
-        VIEW, OBSERVATION, BYTE,
+        VIEW, OBSERVATION, BYTE, MEMBER,
     }
 )
 

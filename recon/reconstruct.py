@@ -23,7 +23,9 @@ others. The temporal variants learn their noise per segment.
 Uncertainty: the per-joint and per-angle standard deviations of the smoothing posterior are
 computed with the 2n cubature points of ``N(m^s_t, P^s_t)`` pushed through forward
 kinematics (exact for the mean and covariance of a linear map, third-order accurate
-otherwise); the per-frame variants have none (NaN).
+otherwise); the per-frame variants have none (NaN). They are the posterior GIVEN the bone
+lengths and marker offsets passed in; :mod:`recon.skeleton_ensemble` pools reconstructions
+with bootstrap skeletons to add the skeleton's own uncertainty.
 """
 
 from __future__ import annotations

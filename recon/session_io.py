@@ -14,7 +14,11 @@ Layouts (all lengths mm, angles rad, pixels px):
     ``offset_binding``, the fitted poses of the labelled frames (``frame``, ``root_position``,
     ``rotations``), every label's reprojection ``errors`` (frame, camera, marker) px, residual
     statistics overall (attrs), ``per_marker`` and ``per_camera`` (count, mean, median, rmse,
-    p95), the objective ``history`` and the optimiser's record in the attrs.
+    p95), the objective ``history`` and the optimiser's record in the attrs. With a bootstrap
+    ensemble (:mod:`recon.skeleton_ensemble`) also ``ensemble/group_lengths`` (member,
+    length_group) mm, ``ensemble/marker_offsets`` (member, marker, xyz) mm,
+    ``ensemble/frame_counts`` (member, frame) and ``ensemble/rmse_px`` (member,), and the
+    attrs ``ensemble_members`` and ``ensemble_seed`` (0 members: no ensemble).
 ``/ground_truth/<run>``
     What a simulation knows exactly: ``joints`` (frame, joint, xyz), ``markers`` (frame,
     marker, xyz), ``rotations`` (frame, bone, xyz) Rodrigues vectors, ``group_lengths``
@@ -29,12 +33,14 @@ from collections.abc import Callable
 
 import numpy as np
 
+from lab.errors import InputDataError
 from lab.session import Session
 from lab.session_runs import Run
 from recon.camera import Camera, CameraSet
 from recon.learn import LearnedSkeleton, ResidualStatistics
 from recon.motion import BEHAVIOURS, PAWS, SimulatedMotion
 from recon.skeleton import Skeleton
+from recon.skeleton_ensemble import SkeletonEnsemble
 
 
 def write_calibration(session: Session, name: str, cameras: CameraSet, *, source: str,
@@ -118,10 +124,20 @@ def _statistics_rows(stats: list[ResidualStatistics]) -> np.ndarray:
 
 
 def write_learned_skeleton(session: Session, name: str, skeleton: Skeleton, learned: LearnedSkeleton, *,
-                           attrs: dict[str, object], overwrite: bool = False) -> str:
-    """Store a learned skeleton as the run ``/skeleton/<name>``; returns the run path."""
+                           attrs: dict[str, object], overwrite: bool = False,
+                           ensemble: SkeletonEnsemble | None = None) -> str:
+    """Store a learned skeleton (and its bootstrap ensemble, if any) as the run
+    ``/skeleton/<name>``; returns the run path."""
     overall = learned.overall
     with session.new_run("skeleton", name, overwrite=overwrite) as run:
+        if ensemble is not None:
+            run.write_array("ensemble/group_lengths", ensemble.group_lengths, dims=("member", "length_group"),
+                            units="mm")
+            run.write_array("ensemble/marker_offsets", ensemble.marker_offsets, dims=("member", "marker", "xyz"),
+                            units="mm")
+            run.write_array("ensemble/frame_counts", ensemble.frame_counts, dims=("member", "frame"), units="1",
+                            attrs={"meaning": "times each labelled frame was drawn for the member's resample"})
+            run.write_array("ensemble/rmse_px", ensemble.rmse_px, dims=("member",), units="px")
         run.write_array("definition_toml", np.array(skeleton.definition_toml), dims=(), units="1")
         run.write_array("length_groups", np.array(skeleton.length_groups), dims=("length_group",), units="1")
         run.write_array("group_lengths", learned.group_lengths, dims=("length_group",), units="mm")
@@ -151,7 +167,9 @@ def write_learned_skeleton(session: Session, name: str, skeleton: Skeleton, lear
                              "converged": learned.converged, "message": learned.message,
                              "loss": learned.loss, "loss_scale_px": learned.loss_scale_px,
                              "labels": overall.count, "mean_px": overall.mean, "median_px": overall.median,
-                             "rmse_px": overall.rmse, "p95_px": overall.p95})
+                             "rmse_px": overall.rmse, "p95_px": overall.p95,
+                             "ensemble_members": 0 if ensemble is None else ensemble.members,
+                             "ensemble_seed": -1 if ensemble is None else ensemble.seed})
     return run.path
 
 
@@ -161,3 +179,24 @@ def read_learned_skeleton(session: Session, name: str | None = None) -> tuple[st
     text = str(session.read_array(f"{base}/definition_toml").data)
     return (text, session.read_array(f"{base}/group_lengths").data,
             session.read_array(f"{base}/marker_offsets").data)
+
+
+def read_skeleton_ensemble(session: Session, name: str | None = None) -> SkeletonEnsemble | None:
+    """The bootstrap ensemble of a skeleton run, or None when it has none.
+
+    Raises
+    ------
+    InputDataError
+        If the stored ensemble's arrays do not fit together (names the run and the array).
+    """
+    base = session.run_path("skeleton", name)
+    if not session.has(f"{base}/ensemble/group_lengths"):
+        return None
+    arrays = {key: session.read_array(f"{base}/ensemble/{key}").data
+              for key in ("group_lengths", "marker_offsets", "frame_counts", "rmse_px")}
+    seed = session.read_attrs(base).get("ensemble_seed", -1)
+    try:
+        return SkeletonEnsemble.create(arrays["group_lengths"], arrays["marker_offsets"], arrays["frame_counts"],
+                                       int(seed), arrays["rmse_px"])
+    except (ValueError, TypeError) as exc:
+        raise InputDataError(f"{session.path}:{base}/ensemble/{exc}") from None

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import time
 from pathlib import Path
 from typing import Annotated
 
@@ -31,6 +32,12 @@ def learn_skeleton(
                     ] = "soft_l1",
     loss_scale_px: Annotated[float, typer.Option("--loss-scale-px", min=0.01,
                                                  help="Scale of --loss soft_l1, px.")] = 10.0,
+    ensemble: Annotated[int, typer.Option("--ensemble", min=0,
+                                          help="Also learn K skeletons on bootstrap resamples of the labelled "
+                                               "frames (K more fits); lab reconstruct then includes the "
+                                               "skeleton's uncertainty in the SDs. 0: none.")] = 0,
+    ensemble_seed: Annotated[int, typer.Option("--ensemble-seed", min=0,
+                                               help="Seed of the bootstrap resampling.")] = 0,
 ) -> None:
     """Learn the animal's bone lengths and marker offsets (and a pose per labelled frame) from a
     session's manual labels, inside the allometric, marker and joint-limit boxes."""
@@ -44,18 +51,42 @@ def learn_skeleton(
     with Progress(TextColumn("{task.description}"), BarColumn(bar_width=None), TextColumn("{task.fields[rms]}"),
                   TimeElapsedColumn(), console=err, transient=True) as bar:
         task = bar.add_task("learning the skeleton", total=None, rms="")
+        member = {"label": ""}
 
         def progress(stage: str, iteration: int, objective: float) -> None:
             quantity = "sqrt(soft-L1)" if loss == "soft_l1" and stage.startswith("polish") else "RMS"
-            bar.update(task, description=f"{stage}: iteration {iteration}",
+            bar.update(task, description=f"{member['label']}{stage}: iteration {iteration}",
                        rms=f"{quantity} {math.sqrt(objective):.3f} px")
 
+        def member_progress(k: int, members: int) -> None:
+            member["label"] = f"bootstrap skeleton {k} of {members}, "
+
+        started = time.perf_counter()
         run, learned, definition = learn_session_skeleton(
             session, labels_run=labels, calibration_run=calibration, name=name, overwrite=overwrite,
             skeleton_override=skeleton,
             options=LearningOptions(max_iterations=max_iterations, loss=loss, loss_scale_px=loss_scale_px),
-            progress=progress)
+            progress=progress, ensemble_members=ensemble, ensemble_seed=ensemble_seed,
+            member_progress=member_progress)
     _report(run, learned, definition)
+    if ensemble:
+        _report_ensemble(session, run, definition, learned, time.perf_counter() - started)
+
+
+def _report_ensemble(session: Path, run: str, skeleton, learned, wall_s: float) -> None:
+    from lab.session import Session
+    from recon.session_io import read_skeleton_ensemble
+
+    with Session.open(session) as s:
+        ensemble = read_skeleton_ensemble(s, run.rsplit("/", 1)[1])
+    out = consoles.stdout()
+    spread = ensemble.group_lengths.std(axis=0, ddof=1) if ensemble.members > 1 else \
+        abs(ensemble.group_lengths[0] - learned.group_lengths)
+    widest = sorted(zip(spread, skeleton.length_groups), reverse=True)[:3]
+    out.print(f"  bootstrap ensemble: {ensemble.members} more skeletons (seed {ensemble.seed}), all fits "
+              f"{wall_s:.1f} s; RMSE {ensemble.rmse_px.min():.2f}-{ensemble.rmse_px.max():.2f} px; widest length "
+              "spread (SD between members): " + ", ".join(f"{g} {v:.2f} mm" for v, g in widest),
+              markup=False, highlight=False, soft_wrap=True)
 
 
 def _objective(learned) -> str:

@@ -58,6 +58,11 @@ def reconstruct(
     name: Annotated[str | None, typer.Option("--name", help="Reconstruction run to write (default: the "
                                                 "variant's name).")] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing run.")] = False,
+    skeleton_ensemble: Annotated[bool, typer.Option("--skeleton-ensemble/--no-skeleton-ensemble",
+                                                    help="With a skeleton run learned with --ensemble, also "
+                                                         "reconstruct with each bootstrap skeleton and pool them, "
+                                                         "so the SDs include the skeleton's uncertainty (acm, "
+                                                         "temporal).")] = True,
 ) -> None:
     """Reconstruct the 3D skeleton of every frame of a detections run with the learned skeleton
     (the ACM: joint angle limits and an unscented RTS smoother whose noise EM learns, or one of
@@ -88,7 +93,8 @@ def reconstruct(
         try:
             outcome = reconstruct_session(session, detections_run=detections, skeleton_run=skeleton,
                                           calibration_run=calibration, name=name, overwrite=overwrite, start=start,
-                                          stop=stop, step=step, options=options, progress=progress)
+                                          stop=stop, step=step, options=options, progress=progress,
+                                          skeleton_ensemble=skeleton_ensemble)
         except PartialReconstructionError as exc:
             failure: PartialReconstructionError | None = exc
             outcome = exc.outcome
@@ -114,6 +120,9 @@ def _report(outcome) -> None:
     text = "n/a" if math.isnan(med) else f"median {med:.2f} px, p95 {p95:.2f} px"
     out.print(f"  reprojection error vs the {outcome.detections_used} confident detections used "
               f"({len(outcome.cameras)} cameras): {text}", markup=False, highlight=False, soft_wrap=True)
+    if outcome.skeleton_members > 1:
+        out.print(f"  pooled over {outcome.skeleton_members} skeletons (the run's and its bootstrap ensemble): "
+                  "the SDs include the skeleton's uncertainty", markup=False, highlight=False, soft_wrap=True)
     if outcome.missing_markers:
         out.print(f"  markers without detections (model only): {', '.join(outcome.missing_markers)}",
                   markup=False, highlight=False, soft_wrap=True)

@@ -24,6 +24,7 @@ from lab.workflows.importing import resolve_context
 from recon.learn import LearnedSkeleton, LearningOptions, Progress, learn_skeleton
 from recon.session_io import read_calibration, write_learned_skeleton
 from recon.skeleton import Skeleton
+from recon.skeleton_ensemble import MemberProgress, learn_skeleton_ensemble
 
 if TYPE_CHECKING:
     from recon.posefit import PoseFitOptions, PoseTrack
@@ -37,14 +38,26 @@ def learn_session_skeleton(session_path: str | os.PathLike[str], *, labels_run: 
                            calibration_run: str | None = None, name: str = DEFAULT_RUN,
                            overwrite: bool = False, skeleton_override: str | None = None,
                            options: LearningOptions = LearningOptions(),
-                           progress: Progress | None = None) -> tuple[str, LearnedSkeleton, Skeleton]:
+                           progress: Progress | None = None, ensemble_members: int = 0, ensemble_seed: int = 0,
+                           member_progress: MemberProgress | None = None) -> tuple[str, LearnedSkeleton, Skeleton]:
     """Fit the animal's skeleton to a session's labels and store it.
+
+    Parameters
+    ----------
+    ensemble_members, ensemble_seed
+        Also learn this many skeletons on bootstrap resamples of the labelled frames
+        (:mod:`recon.skeleton_ensemble`), stored in the same run; ``lab reconstruct`` then
+        carries their spread into the reported uncertainty. 0: none.
+    member_progress
+        Called as ``member_progress(k, members)`` before each ensemble member's fit.
 
     Returns
     -------
     run_path, learned, skeleton
         Where it was stored, the result, and the skeleton definition used.
     """
+    if int(ensemble_members) < 0:
+        raise ValueError(f"ensemble_members must be >= 0, got {ensemble_members}")
     path = Path(session_path)
     context = resolve_context(path, skeleton=skeleton_override)
     skeleton = context.skeleton
@@ -63,15 +76,24 @@ def learn_session_skeleton(session_path: str | os.PathLike[str], *, labels_run: 
              animal.species, len(labels.frames), int(np.isfinite(uv[..., 0]).sum()))
     learned = learn_skeleton(skeleton, cameras, labels.frames, uv, species=animal.species,
                              weight_g=animal.weight_g, options=options, progress=progress)
+    ensemble = None
+    if ensemble_members:
+        log.info("learning %d more skeletons on bootstrap resamples of the labelled frames (seed %d)",
+                 ensemble_members, ensemble_seed)
+        ensemble = learn_skeleton_ensemble(skeleton, cameras, labels.frames, uv, members=int(ensemble_members),
+                                           seed=int(ensemble_seed), species=animal.species,
+                                           weight_g=animal.weight_g, options=options, progress=progress,
+                                           member_progress=member_progress)
     parameters = {"labels": labels_path, "calibration": calibration_path, "name": name,
                   "species": animal.species, "weight_g": animal.weight_g,
                   "max_iterations": options.max_iterations, "loss": learned.loss,
-                  "loss_scale_px": learned.loss_scale_px}
+                  "loss_scale_px": learned.loss_scale_px, "ensemble_members": int(ensemble_members),
+                  "ensemble_seed": int(ensemble_seed)}
     with Session.open(path, "r+") as session:
         with session.step("learn-skeleton", parameters) as step:
             run = write_learned_skeleton(session, name, skeleton, learned, overwrite=overwrite, attrs={
                 "labels_run": labels_path, "calibration_run": calibration_path,
-                "species": animal.species, "weight_g": animal.weight_g})
+                "species": animal.species, "weight_g": animal.weight_g}, ensemble=ensemble)
             step.add_output(run)
     return run, learned, skeleton
 

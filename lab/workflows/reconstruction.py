@@ -2,7 +2,8 @@
 
 Reads a detections run, a learned skeleton run and a calibration run, maps the detections
 onto the calibration's cameras and the skeleton's markers by NAME (aliases included), runs
-:func:`recon.reconstruct.iter_segments` over the frames asked for and stores each segment as
+:func:`recon.reconstruct.iter_segments` over the frames asked for (pooled over the skeleton run's
+bootstrap ensemble when it has one: :mod:`recon.skeleton_ensemble`) and stores each segment as
 soon as it is done into ``/reconstruction/<name>`` (layout: :mod:`recon.reconstruction_io`),
 inside one provenance step.
 
@@ -38,6 +39,7 @@ if TYPE_CHECKING:  # the stages import torch; the CLI imports this module lazily
     from recon.camera import CameraSet
     from recon.reconstruct import ReconstructionOptions, ReconstructionProgress
     from recon.skeleton import Skeleton
+    from recon.skeleton_ensemble import SkeletonEnsemble
 
 log = logging.getLogger(__name__)
 
@@ -52,6 +54,11 @@ METHODS: dict[str, str] = {
 #: ``uncertainty`` attribute of the run: the temporal variants' and the others'.
 UNCERTAINTY = ("cubature sigma points of the smoothing posterior through forward kinematics, given the "
                "skeleton run (its own error is not included)")
+#: ``uncertainty`` attribute when the skeleton run's bootstrap ensemble is pooled in (``{members}``: S).
+POOLED_UNCERTAINTY = ("mixture of {members} reconstructions, with the skeleton run's skeleton and its bootstrap "
+                      "ensemble: per-coordinate variance = mean of the members' posterior variances (cubature "
+                      "sigma points through forward kinematics) + variance between the members' means; joints, "
+                      "markers and angles are the members' mean, the state and the noise the main skeleton's")
 NO_UNCERTAINTY = "none (NaN): per-frame variants have no posterior"
 
 
@@ -106,6 +113,8 @@ class ReconstructionOutcome:
         The cameras used (the calibration's that the detections have).
     missing_markers
         Markers of the skeleton the detections do not have (reconstructed from the model alone).
+    skeleton_members
+        Skeletons pooled: 1, or 1 + the skeleton run's ensemble members.
     """
 
     run: str
@@ -119,6 +128,7 @@ class ReconstructionOutcome:
     detections_used: int
     cameras: tuple[str, ...]
     missing_markers: tuple[str, ...] = field(default=())
+    skeleton_members: int = 1
 
     @property
     def failed(self) -> tuple[SegmentSummary, ...]:
@@ -151,6 +161,7 @@ class _Inputs:
     group_lengths: np.ndarray
     marker_offsets: np.ndarray
     missing_markers: tuple[str, ...]
+    ensemble: SkeletonEnsemble | None
 
 
 def _frame_positions(frames: np.ndarray, start: int | None, stop: int | None, step: int, source: str) -> np.ndarray:
@@ -180,9 +191,9 @@ def _frame_positions(frames: np.ndarray, start: int | None, stop: int | None, st
 
 
 def _read_inputs(session: Session, path: Path, detections_path: str, skeleton_path: str, calibration_path: str,
-                 start: int | None, stop: int | None, step: int, threshold: float) -> _Inputs:
+                 start: int | None, stop: int | None, step: int, threshold: float, with_ensemble: bool) -> _Inputs:
     from detect.session_io import read_detections
-    from recon.session_io import read_calibration, read_learned_skeleton
+    from recon.session_io import read_calibration, read_learned_skeleton, read_skeleton_ensemble
     from recon.skeleton import Skeleton
 
     detections = read_detections(session, detections_path.rsplit("/", 1)[1])
@@ -202,6 +213,17 @@ def _read_inputs(session: Session, path: Path, detections_path: str, skeleton_pa
         if not np.isfinite(data).all():
             raise InputDataError(f"{where}: expected finite mm values; found {int((~np.isfinite(data)).sum())} "
                                  "non-finite ones")
+    ensemble = None
+    if with_ensemble:
+        try:
+            ensemble = read_skeleton_ensemble(session, skeleton_path.rsplit("/", 1)[1])
+        except InputDataError as exc:
+            raise InputDataError(f"{path}:{exc}") from None
+        if ensemble is not None and (ensemble.group_lengths.shape[1:] != np.shape(lengths)
+                                     or ensemble.marker_offsets.shape[1:] != np.shape(offsets)):
+            raise InputDataError(f"{path}:{skeleton_path}/ensemble: expected members of shapes "
+                                 f"{np.shape(lengths)} and {np.shape(offsets)} like the run's own skeleton; found "
+                                 f"{ensemble.group_lengths.shape[1:]} and {ensemble.marker_offsets.shape[1:]}")
     source = f"{path}:{detections_path}"
     positions = _frame_positions(detections.frames, start, stop, step, source)
     uv, confidence, used, missing = align_detections(detections, cameras, skeleton, source)
@@ -214,7 +236,7 @@ def _read_inputs(session: Session, path: Path, detections_path: str, skeleton_pa
                              f"{frames[-1]} is more confident than {threshold:g} (--confidence); nothing to "
                              "reconstruct from")
     return _Inputs(skeleton, used, frames, uv, confidence, np.asarray(lengths, float), np.asarray(offsets, float),
-                   missing)
+                   missing, ensemble)
 
 
 def _reprojection(reprojected: np.ndarray, uv: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray,
@@ -234,7 +256,8 @@ def reconstruct_session(session_path: str | os.PathLike[str], *, detections_run:
                         skeleton_run: str | None = None, calibration_run: str | None = None,
                         name: str | None = None, overwrite: bool = False, start: int | None = None,
                         stop: int | None = None, step: int = 1, options: ReconstructionOptions | None = None,
-                        progress: ReconstructionProgress | None = None) -> ReconstructionOutcome:
+                        progress: ReconstructionProgress | None = None,
+                        skeleton_ensemble: bool = True) -> ReconstructionOutcome:
     """Reconstruct the frames of a detections run and store them as ``/reconstruction/<name>``.
 
     Parameters
@@ -254,7 +277,13 @@ def reconstruct_session(session_path: str | os.PathLike[str], *, detections_run:
     options
         :class:`recon.reconstruct.ReconstructionOptions` (variant, confidence, EM, segments).
     progress
-        Called as ``progress(stage, done, total)`` (stages ``"segment"`` and ``"EM"``).
+        Called as ``progress(stage, done, total)`` (stages ``"segment"`` and ``"EM"``; with an
+        ensemble also ``"skeleton s of S: EM"``).
+    skeleton_ensemble
+        When the skeleton run holds a bootstrap ensemble (``lab learn-skeleton --ensemble``)
+        and the variant is temporal, reconstruct with every member too and pool them
+        (:mod:`recon.skeleton_ensemble`): the reported SDs then include the skeleton's
+        uncertainty. False: the run's own skeleton only.
 
     Returns
     -------
@@ -277,10 +306,10 @@ def reconstruct_session(session_path: str | os.PathLike[str], *, detections_run:
     from recon.reconstruct import (
         TEMPORAL_VARIANTS,
         ReconstructionOptions,
-        iter_segments,
         plan_segments,
     )
     from recon.reconstruction_io import ReconstructionShape, ReconstructionWriter
+    from recon.skeleton_ensemble import iter_pooled_segments
 
     options = options or ReconstructionOptions()
     if int(step) < 1:
@@ -296,7 +325,7 @@ def reconstruct_session(session_path: str | os.PathLike[str], *, detections_run:
         skeleton_path = session.run_path("skeleton", skeleton_run)
         calibration_path = session.run_path("calibration", calibration_run)
         inputs = _read_inputs(session, path, detections_path, skeleton_path, calibration_path, start, stop,
-                              int(step), options.confidence_threshold)
+                              int(step), options.confidence_threshold, skeleton_ensemble)
     skeleton, cameras = inputs.skeleton, inputs.cameras
     valid = np.isfinite(inputs.uv).all(-1) & (inputs.confidence > options.confidence_threshold)
     plan = plan_segments(len(inputs.frames), options.segment_frames, options.overlap_frames)
@@ -305,13 +334,23 @@ def reconstruct_session(session_path: str | os.PathLike[str], *, detections_run:
                                 skeleton.n_joints, skeleton.n_bones, skeleton.n_markers, len(cameras),
                                 options.em.max_iterations)
     temporal = options.variant in TEMPORAL_VARIANTS
+    lengths, offsets = inputs.group_lengths[None], inputs.marker_offsets[None]
+    if inputs.ensemble is not None and temporal:
+        lengths = np.concatenate([lengths, inputs.ensemble.group_lengths])
+        offsets = np.concatenate([offsets, inputs.ensemble.marker_offsets])
+    elif inputs.ensemble is not None:
+        log.info("the %s variant has no posterior: the skeleton ensemble of %s is not used", options.variant,
+                 skeleton_path)
+    members = len(lengths)
+    uncertainty = (POOLED_UNCERTAINTY.format(members=members) if members > 1 else UNCERTAINTY) if temporal \
+        else NO_UNCERTAINTY
     first, last = int(inputs.frames[0]), int(inputs.frames[-1])
     parameters = {"detections": detections_path, "skeleton": skeleton_path, "calibration": calibration_path,
                   "name": name, "variant": options.variant, "start": first, "stop": last + 1, "step": int(step),
                   "confidence_threshold": options.confidence_threshold, "stop_rule": options.em.stop,
                   "max_iterations": options.em.max_iterations, "segment_frames": options.segment_frames,
                   "overlap_frames": options.overlap_frames, "chain_frames": options.chain_frames,
-                  "chain_overlap": options.chain_overlap}
+                  "chain_overlap": options.chain_overlap, "skeleton_members": members}
     log.info("reconstructing %d frames (%d to %d, step %d) of %s with the %s variant in %d segment(s)",
              len(inputs.frames), first, last, step, detections_path, options.variant, len(plan))
     began = time.perf_counter()
@@ -321,9 +360,8 @@ def reconstruct_session(session_path: str | os.PathLike[str], *, detections_run:
         with session.step("reconstruct", parameters) as record:
             with session.new_run("reconstruction", name, overwrite=overwrite) as run:
                 writer = ReconstructionWriter(run, shape)
-                for segment in iter_segments(skeleton, cameras, inputs.frames, inputs.uv, inputs.confidence,
-                                             inputs.group_lengths, inputs.marker_offsets, options=options,
-                                             progress=progress):
+                for segment in iter_pooled_segments(skeleton, cameras, inputs.frames, inputs.uv, inputs.confidence,
+                                                    lengths, offsets, options=options, progress=progress):
                     own = slice(segment.start, segment.stop)
                     rms, count, used = _reprojection(segment.reprojected_px, inputs.uv[own], valid[own])
                     writer.write_segment(segment, rms, count)
@@ -347,7 +385,7 @@ def reconstruct_session(session_path: str | os.PathLike[str], *, detections_run:
                     "max_iterations": options.em.max_iterations, "segment_frames": options.segment_frames,
                     "overlap_frames": options.overlap_frames, "chain_frames": options.chain_frames,
                     "chain_overlap": options.chain_overlap, "initial_variance": options.initial_variance,
-                    "uncertainty": UNCERTAINTY if temporal else NO_UNCERTAINTY, "wall_time_s": wall,
+                    "uncertainty": uncertainty, "skeleton_members": members, "wall_time_s": wall,
                     "failed_segments": len(failed), "skeleton": skeleton.name,
                     "state_names": space.state_names(), "joint_names": list(skeleton.joint_names),
                     "bone_names": list(skeleton.bone_names), "marker_names": list(skeleton.marker_names),
@@ -360,7 +398,7 @@ def reconstruct_session(session_path: str | os.PathLike[str], *, detections_run:
                     else (float("nan"), float("nan")))
     outcome = ReconstructionOutcome(run.path, options.variant, METHODS[options.variant], inputs.frames, int(step),
                                     tuple(summaries), time.perf_counter() - began, reprojection,
-                                    int(valid.sum()), tuple(cameras.names), inputs.missing_markers)
+                                    int(valid.sum()), tuple(cameras.names), inputs.missing_markers, members)
     if failed:
         ranges = "; ".join(f"frames {s.start_frame}-{s.stop_frame - 1}: {s.error}" for s in failed)
         raise PartialReconstructionError(

@@ -1,0 +1,146 @@
+"""Benchmark: does pooling a bootstrap ensemble of skeletons make the ACM's SDs honest?
+
+``simulated``: a simulated recording (ground truth known) is reconstructed with the skeleton
+learned from its labels, alone and pooled with K more skeletons learned on bootstrap
+resamples of those labels (``lab learn-skeleton --ensemble K``, :mod:`recon.skeleton_ensemble`).
+It reports the joint errors and the share of true joint coordinates inside +-2 posterior SDs
+(95 % would be exact), overall and per joint group.
+
+``real``: table_2 of the published rig (skeleton from its manual labels, K more on resamples),
+81600-82400 at dt = 5 and dt = 1, all cameras and cam1 (camera 0) left out: the reprojection
+errors of the pooled reconstruction against those of the run's skeleton alone, through the
+same workflow as ``lab reconstruct`` (``--skeleton-ensemble`` / ``--no-skeleton-ensemble``).
+
+Run:  .venv/bin/python benchmarks/bench_skeleton_ensemble.py simulated [--seeds 3] [--members 4]
+      .venv/bin/python benchmarks/bench_skeleton_ensemble.py real [--members 4]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import bench_reconstruction as bench
+
+
+def _coverage(skeleton, joints: np.ndarray, sd: np.ndarray, truth: np.ndarray) -> dict:
+    error = np.linalg.norm(joints - truth, axis=-1)
+    out = {"joint_median_mm": float(np.nanmedian(error)), "joint_p95_mm": float(np.nanpercentile(error, 95))}
+    for group, fraction in bench.within_2sd_by_group(skeleton, (joints - truth) / sd).items():
+        out["inside_2sd" + ("" if group == "all" else f"_{group}")] = fraction
+    return out
+
+
+def simulated(args: argparse.Namespace) -> None:
+    from detect.session_io import read_labels
+    from lab.session import Session
+    from recon.learn import learn_skeleton
+    from recon.reconstruct import ReconstructionOptions, reconstruct
+    from recon.skeleton import load_skeleton
+    from recon.skeleton_ensemble import iter_pooled_segments, learn_skeleton_ensemble
+
+    skeleton = load_skeleton("acm-rodent")
+    for seed in range(1, args.seeds + 1):
+        with tempfile.TemporaryDirectory() as tmp:
+            path = bench._simulate(Path(tmp), args.frames, seed, 200)
+            cameras, det, truth = bench._load_sim(path)
+            with Session.open(path) as s:
+                labels = read_labels(s, "sim")
+        started = time.perf_counter()
+        main = learn_skeleton(skeleton, cameras, labels.frames, labels.uv, species="rat", weight_g=300.0)
+        ensemble = learn_skeleton_ensemble(skeleton, cameras, labels.frames, labels.uv, members=args.members,
+                                           seed=seed, species="rat", weight_g=300.0)
+        learn_s = time.perf_counter() - started
+        options = ReconstructionOptions(variant="acm")
+        alone = reconstruct(skeleton, cameras, det.frames, det.uv, det.confidence, main.group_lengths,
+                            main.marker_offsets, options=options)
+        started = time.perf_counter()
+        lengths = np.concatenate([main.group_lengths[None], ensemble.group_lengths])
+        offsets = np.concatenate([main.marker_offsets[None], ensemble.marker_offsets])
+        pooled = list(iter_pooled_segments(skeleton, cameras, det.frames, det.uv, det.confidence, lengths, offsets,
+                                           options=options))
+        pooled_s = time.perf_counter() - started
+        joints = np.concatenate([p.joints for p in pooled])
+        sd = np.concatenate([p.joint_std for p in pooled])
+        for name, (j, s) in {"run's skeleton alone": (alone.joints, alone.joint_std),
+                             f"pooled with {args.members} bootstrap skeletons": (joints, sd)}.items():
+            row = {"seed": seed, "estimate": name, **_coverage(skeleton, j, s, truth["joints"])}
+            print(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()}), flush=True)
+        print(json.dumps({"seed": seed, "all_fits_s": round(learn_s, 1), "pooled_reconstruction_s": round(pooled_s, 1),
+                          "alone_reconstruction_s": round(alone.wall_time_s, 1)}), flush=True)
+
+
+def real(args: argparse.Namespace) -> None:
+    if not bench.DATA.exists():
+        print(f"skipped: {bench.DATA} not found")
+        return
+    from lab.session import Session
+    from lab.workflows.learning import learn_session_skeleton
+    from lab.workflows.reconstruction import reconstruct_session
+    from recon.reconstruction_io import read_reconstruction
+
+    run, start, stop = "labels_dlc_081600_082400", 81600, 82400
+    with tempfile.TemporaryDirectory() as tmp:
+        session = bench._real_session(Path(tmp))          # also learns 'learned' (no ensemble)
+        started = time.perf_counter()
+        learn_session_skeleton(session, name="ensemble", ensemble_members=args.members, ensemble_seed=0)
+        print(json.dumps({"members": args.members, "all_fits_s": round(time.perf_counter() - started, 1)}),
+              flush=True)
+        for step in (5, 1):
+            skeleton, cameras, _, _, frames, uv, conf = bench.load_real(session, run, start, stop, step, "ensemble")
+            confident = np.isfinite(uv[..., 0]) & (conf > 0.9)
+            for pooled in (False, True):
+                for leave_out in (None, 0):
+                    name = f"s{step}-{'pooled' if pooled else 'alone'}-{leave_out}"
+                    source = run
+                    if leave_out is not None:                 # a copy of the detections without camera 0
+                        source = _without_camera(session, run, cameras.names[leave_out])
+                    outcome = reconstruct_session(session, detections_run=source, skeleton_run="ensemble",
+                                                  name=name, start=start, stop=stop, step=step,
+                                                  skeleton_ensemble=pooled)
+                    with Session.open(session) as s:
+                        uv_hat = read_reconstruction(s, name).uv
+                    cams = [leave_out] if leave_out is not None else list(range(len(cameras)))
+                    e = np.linalg.norm(uv_hat - uv, axis=-1)[:, cams][confident[:, cams]]
+                    print(json.dumps({"step": step, "pooled": pooled, "left_out": leave_out,
+                                      "skeletons": outcome.skeleton_members, "median_px": round(float(np.median(e)), 3),
+                                      "p95_px": round(float(np.percentile(e, 95)), 2),
+                                      "wall_s": round(outcome.wall_time_s, 1)}), flush=True)
+
+
+def _without_camera(session: Path, run: str, camera: str) -> str:
+    from detect.observations import MarkerDetections
+    from detect.session_io import read_detections, write_detections
+    from lab.session import Session
+
+    name = f"{run}-without-{camera}"
+    with Session.open(session, "r+") as s:
+        if name not in s.runs("detection"):
+            d = read_detections(s, run)
+            confidence = d.confidence.copy()
+            confidence[:, list(d.camera_names).index(camera)] = 0.0
+            write_detections(s, name, MarkerDetections.create(d.frames, d.uv, confidence, list(d.camera_names),
+                                                              list(d.marker_names), model=f"{run} without camera "
+                                                              f"{camera}"))
+    return name
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("mode", choices=("simulated", "real"))
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--members", type=int, default=4)
+    parser.add_argument("--frames", type=int, default=600)
+    args = parser.parse_args()
+    simulated(args) if args.mode == "simulated" else real(args)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,228 @@
+"""Skeletons learned on resampled labels, and reconstructions that carry their spread.
+
+The ACM's posterior standard deviations are those GIVEN the learned skeleton: the error of
+the bone lengths and marker offsets is not in them. On simulated animals that leaves 79 % of
+the true joint coordinates inside +-2 SD instead of 95 % (``benchmarks/RESULTS.md``), most
+in the tail and the spine, whose lengths the labels determine least.
+
+This module estimates that part by a bootstrap over the labelled frames: the skeleton is
+learned again on ``K`` resamples (frames drawn with replacement, as many as there are), each
+with the same pipeline as the main fit (:func:`recon.learn.learn_skeleton`). A recording is
+then reconstructed with the main skeleton and with every member, and the ``K + 1``
+reconstructions are pooled as an equally weighted mixture: joint, marker and angle means are
+the members' mean, and each coordinate's variance is the mean of the members' posterior
+variances plus the variance between the members' means (the law of total variance).
+
+The latent state, its covariance and the learned noise of a pooled reconstruction stay those
+of the main skeleton: a latent state belongs to one skeleton and is not averaged.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+
+import numpy as np
+
+from recon.camera import CameraSet
+from recon.learn import LearningOptions, Progress, learn_skeleton
+from recon.projection import project
+from recon.reconstruct import ReconstructionOptions, ReconstructionProgress, SegmentResult, iter_segments
+from recon.skeleton import Skeleton
+
+log = logging.getLogger(__name__)
+
+#: ``progress(member, members)`` before each member's fit (member counts from 1).
+MemberProgress = Callable[[int, int], None]
+
+
+@dataclass(frozen=True, eq=False)
+class SkeletonEnsemble:
+    """Skeletons learned on bootstrap resamples of the labelled frames.
+
+    Attributes
+    ----------
+    group_lengths
+        (K, G) mm: each member's length of every length group.
+    marker_offsets
+        (K, M, 3) mm: each member's marker offsets, in the frame of the bone ending at the
+        marker's joint.
+    frame_counts
+        (K, F): how often each labelled frame was drawn for each member (each row sums to F).
+    seed
+        Seed of the resampling (``numpy.random.default_rng``).
+    rmse_px
+        (K,) each member's RMS reprojection error over the labels it was fitted to.
+    """
+
+    group_lengths: np.ndarray
+    marker_offsets: np.ndarray
+    frame_counts: np.ndarray
+    seed: int
+    rmse_px: np.ndarray
+
+    @classmethod
+    def create(cls, group_lengths: np.ndarray, marker_offsets: np.ndarray, frame_counts: np.ndarray,
+               seed: int, rmse_px: np.ndarray) -> SkeletonEnsemble:
+        """Check the shapes and values; raises ``ValueError`` naming the array at fault."""
+        lengths = np.asarray(group_lengths, dtype=float)
+        offsets = np.asarray(marker_offsets, dtype=float)
+        counts = np.asarray(frame_counts, dtype=np.int64)
+        rmse = np.asarray(rmse_px, dtype=float)
+        if lengths.ndim != 2 or len(lengths) < 1:
+            raise ValueError(f"group_lengths: expected (member, length_group) mm; got shape {lengths.shape}")
+        k = len(lengths)
+        if offsets.ndim != 3 or offsets.shape[0] != k or offsets.shape[2] != 3:
+            raise ValueError(f"marker_offsets: expected ({k}, marker, 3) mm; got shape {offsets.shape}")
+        if counts.ndim != 2 or counts.shape[0] != k or (counts.sum(axis=1) != counts.shape[1]).any():
+            raise ValueError(f"frame_counts: expected ({k}, frame) counts whose rows sum to the number of "
+                             f"frames; got shape {counts.shape}")
+        if rmse.shape != (k,):
+            raise ValueError(f"rmse_px: expected ({k},) px; got shape {rmse.shape}")
+        if not (np.isfinite(lengths).all() and np.isfinite(offsets).all()):
+            raise ValueError("group_lengths, marker_offsets: expected finite mm values")
+        return cls(lengths, offsets, counts, int(seed), rmse)
+
+    @property
+    def members(self) -> int:
+        return len(self.group_lengths)
+
+
+def bootstrap_frame_counts(n_frames: int, members: int, seed: int) -> np.ndarray:
+    """(members, n_frames) int: how often each frame is drawn in each bootstrap resample.
+
+    Each resample draws ``n_frames`` frames uniformly with replacement, so each row sums to
+    ``n_frames``; the same seed gives the same resamples.
+    """
+    if n_frames < 1 or members < 1:
+        raise ValueError(f"need at least one frame and one member; got {n_frames} frames, {members} members")
+    rng = np.random.default_rng(seed)
+    return np.stack([np.bincount(rng.integers(0, n_frames, n_frames), minlength=n_frames)
+                     for _ in range(members)])
+
+
+def learn_skeleton_ensemble(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarray, uv: np.ndarray, *,
+                            members: int, seed: int = 0, species: str, weight_g: float,
+                            options: LearningOptions = LearningOptions(), progress: Progress | None = None,
+                            member_progress: MemberProgress | None = None) -> SkeletonEnsemble:
+    """Learn the skeleton on ``members`` bootstrap resamples of the labelled frames.
+
+    Parameters
+    ----------
+    skeleton, cameras, frames, uv, species, weight_g, options, progress
+        As for :func:`recon.learn.learn_skeleton` (``uv`` (F, C, M, 2) px).
+    members
+        Number of resamples ``K`` (each costs one skeleton fit).
+    seed
+        Seed of the resampling.
+    member_progress
+        Called as ``member_progress(k, members)`` before member ``k`` (from 1).
+
+    Returns
+    -------
+    SkeletonEnsemble
+    """
+    uv = np.asarray(uv, dtype=float)
+    counts = bootstrap_frame_counts(len(uv), members, seed)
+    lengths, offsets, rmse = [], [], []
+    for k, row in enumerate(counts):
+        if member_progress is not None:
+            member_progress(k + 1, members)
+        pick = np.repeat(np.arange(len(uv)), row)
+        # a frame drawn twice is fitted as two frames with the same labels: positions, not frame numbers
+        learned = learn_skeleton(skeleton, cameras, np.arange(len(pick)), uv[pick], species=species,
+                                 weight_g=weight_g, options=options, progress=progress)
+        log.info("ensemble member %d of %d: RMS %.3f px over %d labels", k + 1, members, learned.overall.rmse,
+                 learned.overall.count)
+        lengths.append(learned.group_lengths)
+        offsets.append(learned.marker_offsets)
+        rmse.append(learned.overall.rmse)
+    return SkeletonEnsemble.create(np.stack(lengths), np.stack(offsets), counts, seed, np.array(rmse))
+
+
+def mixture_moments(means: np.ndarray, stds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and standard deviation of an equally weighted mixture.
+
+    Parameters
+    ----------
+    means, stds
+        (K, ...) each component's mean and standard deviation.
+
+    Returns
+    -------
+    mean, std
+        (...): ``mean(means)`` and ``sqrt(mean(stds**2) + var(means))`` (population variance).
+    """
+    means, stds = np.asarray(means, float), np.asarray(stds, float)
+    mean = means.mean(axis=0)
+    variance = (stds ** 2).mean(axis=0) + ((means - mean) ** 2).mean(axis=0)
+    return mean, np.sqrt(variance)
+
+
+def pool_segments(parts: list[SegmentResult], cameras: CameraSet) -> SegmentResult:
+    """One segment from the same segment reconstructed with several skeletons (the main first).
+
+    Members whose segment failed are left out (and logged); if the main skeleton's failed,
+    the pooled segment is that failure. The state, covariance, noise and EM traces are the
+    main skeleton's; joints, markers and angles are the mixture of the members that
+    succeeded, and the markers' reprojection is that of the mixture's mean markers.
+    """
+    main = parts[0]
+    if main.error is not None:
+        return main
+    good = [p for p in parts if p.error is None]
+    if len(good) < len(parts):
+        log.warning("frames %d-%d: %d of %d ensemble skeletons failed and are left out of the pooled "
+                    "uncertainty", main.start, main.stop - 1, len(parts) - len(good), len(parts))
+    joints, joint_std = mixture_moments(np.stack([p.joints for p in good]), np.stack([p.joint_std for p in good]))
+    rotations, rotation_std = mixture_moments(np.stack([p.rotations for p in good]),
+                                              np.stack([p.rotation_std for p in good]))
+    markers = np.stack([p.markers for p in good]).mean(axis=0)
+    reprojected = project(markers, cameras).transpose(0, 2, 1, 3)
+    wall = float(sum(p.wall_time_s for p in parts))
+    return dataclasses.replace(main, joints=joints, joint_std=joint_std, markers=markers, rotations=rotations,
+                               rotation_std=rotation_std, reprojected_px=reprojected, wall_time_s=wall)
+
+
+def iter_pooled_segments(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarray, uv: np.ndarray,
+                         confidence: np.ndarray, group_lengths: np.ndarray, marker_offsets: np.ndarray, *,
+                         options: ReconstructionOptions = ReconstructionOptions(),
+                         progress: ReconstructionProgress | None = None) -> Iterator[SegmentResult]:
+    """:func:`recon.reconstruct.iter_segments` with several skeletons, pooled segment by segment.
+
+    Parameters
+    ----------
+    group_lengths, marker_offsets
+        (S, G) and (S, M, 3) mm: the main skeleton first, then the ensemble's members.
+    Other parameters
+        As for :func:`recon.reconstruct.iter_segments`; ``progress`` sees the main skeleton's
+        stages as they are and the others' EM stages as ``"skeleton s of S: EM"``.
+
+    Yields
+    ------
+    SegmentResult
+        Pooled by :func:`pool_segments` (with ``S = 1`` exactly ``iter_segments``' own); only
+        ``S`` segments are held at a time.
+    """
+    lengths, offsets = np.asarray(group_lengths, float), np.asarray(marker_offsets, float)
+    count = len(lengths)
+    if count == 1:                                  # one skeleton: nothing to pool
+        yield from iter_segments(skeleton, cameras, frames, uv, confidence, lengths[0], offsets[0], options=options,
+                                 progress=progress)
+        return
+
+    def reporter(s: int) -> ReconstructionProgress | None:
+        if progress is None or s == 0:
+            return progress
+
+        def member(stage: str, done: int, total: int) -> None:
+            if stage != "segment":                  # the main skeleton's run reports the segments
+                progress(f"skeleton {s + 1} of {count}: {stage}", done, total)
+        return member
+
+    runs = [iter_segments(skeleton, cameras, frames, uv, confidence, lengths[s], offsets[s], options=options,
+                          progress=reporter(s)) for s in range(count)]
+    for parts in zip(*runs, strict=True):
+        yield pool_segments(list(parts), cameras)
