@@ -12,7 +12,7 @@ import torch
 import recon.kinematics as kinematics_module
 import recon.latent as latent_module
 import recon.projection as projection_module
-from recon.camera import CameraSet, look_at
+from recon.camera import Camera, CameraSet, look_at
 from recon.kinematics import KinematicTree, PoseGeometry
 from recon.latent import PoseSpace
 from recon.projection import distort_normalised_torch, project_torch
@@ -126,7 +126,9 @@ def test_projection_chunks_and_masks(cameras: CameraSet, monkeypatch) -> None:
     centre = torch.tensor(cameras.centres_mm[0])
     axis = torch.tensor(cameras.rotation[0, 2])
     points[0, 0] = centre - 10 * axis  # behind camera 0
-    points[0, 1] = centre + torch.tensor(cameras.rotation[0, 0]) * 5.0  # depth 0 for camera 0
+    # on camera 0's image plane, a micron behind it (exactly 0 is only exact with an axis-aligned camera:
+    # see below; here round-off decides the sign on some CPUs)
+    points[0, 1] = centre + torch.tensor(cameras.rotation[0, 0]) * 5.0 - 1e-3 * axis
     points[1, 2] = float("nan")
     whole = project_torch(points, cameras)
     graph = project_torch(points.clone().requires_grad_(True), cameras)
@@ -137,12 +139,20 @@ def test_projection_chunks_and_masks(cameras: CameraSet, monkeypatch) -> None:
     torch.testing.assert_close(graph.uv_px.detach(), whole.uv_px, rtol=1e-15, atol=1e-12, equal_nan=True)
     monkeypatch.setattr(projection_module, "_PROJECTION_CHUNK", 3)
     chunked = project_torch(points, cameras)
-    torch.testing.assert_close(chunked.uv_px, whole.uv_px, rtol=0, atol=0, equal_nan=True)
-    torch.testing.assert_close(chunked.depth_mm, whole.depth_mm, rtol=0, atol=0, equal_nan=True)
+    # the same arithmetic in other batch sizes: equal up to the round-off of the CPU's batched kernels
+    torch.testing.assert_close(chunked.uv_px, whole.uv_px, rtol=1e-13, atol=1e-9, equal_nan=True)
+    torch.testing.assert_close(chunked.depth_mm, whole.depth_mm, rtol=1e-13, atol=1e-9, equal_nan=True)
     in_front = project_torch(points[2:], cameras)  # no point behind: the unmasked path
-    torch.testing.assert_close(in_front.uv_px, whole.uv_px[2:], rtol=0, atol=0)
+    torch.testing.assert_close(in_front.uv_px, whole.uv_px[2:], rtol=1e-13, atol=1e-9)
     single = project_torch(points, cameras[1])
     torch.testing.assert_close(single.uv_px, whole.uv_px[..., 1, :], rtol=1e-14, atol=1e-12, equal_nan=True)
+    # depth exactly 0 (a camera at the origin looking along +z, the point beside it) is behind too
+    at_origin = CameraSet.create([Camera.create("plane", fx=800.0, fy=800.0, cx=640.0, cy=512.0,
+                                                image_size=(1280, 1024), translation_mm=(0.0, 0.0, 0.0),
+                                                rotation=np.eye(3))])
+    on_plane = project_torch(torch.tensor([[[5.0, 0.0, 0.0], [0.0, 0.0, 100.0]]], dtype=F64), at_origin)
+    assert on_plane.depth_mm[0, 0, 0] == 0.0 and torch.isnan(on_plane.uv_px[0, 0, 0]).all()
+    assert torch.isfinite(on_plane.uv_px[0, 1, 0]).all()
 
 
 def test_projection_gradients_behind_a_camera_are_zero(cameras: CameraSet, monkeypatch) -> None:
