@@ -139,6 +139,9 @@ class SegmentResult:
         Time of this segment.
     error
         None, or why this segment failed (its arrays are then NaN).
+    skeletons
+        How many skeletons the joints, markers, angles and SDs pool
+        (:mod:`recon.skeleton_ensemble`; 1: the skeleton passed in alone).
     """
 
     start: int
@@ -159,6 +162,7 @@ class SegmentResult:
     converged: bool
     wall_time_s: float
     error: str | None = None
+    skeletons: int = 1
 
 
 @dataclass(frozen=True, eq=False)

@@ -35,6 +35,9 @@ cameras, ``S`` segments, ``I`` the EM iteration cap); every dataset carries ``di
 ``segments/iterations``, ``segments/converged``, ``segments/wall_time_s`` (s), ``segments/error``
     EM's M-steps, whether its stopping rule was met, the segment's time, and why it failed
     ('' when it did not).
+``segments/skeletons`` (segment,)
+    How many skeletons the segment's joints, markers, angles and SDs pool (1: the skeleton
+    run's own alone; more with its bootstrap ensemble, :mod:`recon.skeleton_ensemble`).
 
 The run's attributes name the variant, the method, the runs used, the settings, the
 uncertainty method, the total wall time and the names of the state entries, joints, bones,
@@ -141,7 +144,7 @@ class ReconstructionWriter:
             "log_likelihood": np.full((S, shape.max_iterations + 1), np.nan),
             "parameter_change": np.full((S, shape.max_iterations), np.nan),
             "iterations": np.zeros(S, dtype=np.int64), "converged": np.zeros(S, dtype=bool),
-            "wall_time_s": np.full(S, np.nan),
+            "wall_time_s": np.full(S, np.nan), "skeletons": np.zeros(S, dtype=np.int64),
         }
         self._errors = [""] * S
         self._done = np.zeros(S, dtype=bool)
@@ -186,6 +189,7 @@ class ReconstructionWriter:
         t["iterations"][s] = segment.iterations
         t["converged"][s] = segment.converged
         t["wall_time_s"][s] = segment.wall_time_s
+        t["skeletons"][s] = segment.skeletons
         self._errors[s] = segment.error or ""
         self._done[s] = True
 
@@ -225,6 +229,8 @@ class ReconstructionWriter:
         run.write_array("segments/iterations", t["iterations"], dims=seg, units="1")
         run.write_array("segments/converged", t["converged"], dims=seg, units="1")
         run.write_array("segments/wall_time_s", t["wall_time_s"], dims=seg, units="s")
+        run.write_array("segments/skeletons", t["skeletons"], dims=seg, units="1",
+                        attrs={"meaning": "skeletons pooled into the segment's joints and SDs (1: the run's own)"})
         run.write_array("segments/error", np.array(self._errors, dtype=str).reshape(-1), dims=seg, units="1",
                         attrs={"meaning": "why the segment failed (its frames are NaN); empty when it did not"})
         run.write_attrs("", dict(attrs))
@@ -246,6 +252,8 @@ class StoredSegment:
         EM traces (padding removed).
     iterations, converged, wall_time_s, error
         As stored (``error`` is '' for a segment that did not fail).
+    skeletons
+        Skeletons pooled (1 for runs written before this was stored).
     """
 
     start_frame: int
@@ -261,6 +269,7 @@ class StoredSegment:
     converged: bool
     wall_time_s: float
     error: str
+    skeletons: int = 1
 
 
 @dataclass(frozen=True, eq=False)
@@ -328,6 +337,8 @@ def read_reconstruction(session: Session, name: str | None = None, *, state: boo
     table = {key: read(f"segments/{key}") for key in (
         "start_frame", "stop_frame", "mu0", "V0", "Q", "R", "observed_dimensions", "log_likelihood",
         "parameter_change", "iterations", "converged", "wall_time_s", "error")}
+    pooled = read("segments/skeletons") if session.has(f"{base}/segments/skeletons") else \
+        np.ones(len(table["start_frame"]), dtype=np.int64)
     segments = []
     for s in range(len(table["start_frame"])):
         ll, change = table["log_likelihood"][s], table["parameter_change"][s]
@@ -335,7 +346,7 @@ def read_reconstruction(session: Session, name: str | None = None, *, state: boo
             int(table["start_frame"][s]), int(table["stop_frame"][s]), table["mu0"][s], table["V0"][s],
             table["Q"][s], table["R"][s], table["observed_dimensions"][s].astype(bool), ll[np.isfinite(ll)],
             change[np.isfinite(change)], int(table["iterations"][s]), bool(table["converged"][s]),
-            float(table["wall_time_s"][s]), str(table["error"][s])))
+            float(table["wall_time_s"][s]), str(table["error"][s]), int(pooled[s])))
     return StoredReconstruction(
         path=base, frames=read("frame"), state_mean=read("state_mean") if state else None,
         state_covariance=read("state_covariance") if state else None, root_position=read("root_position"),

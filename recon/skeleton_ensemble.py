@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lab.errors import LabError, NumericalError
 from recon.camera import CameraSet
 from recon.learn import LearningOptions, Progress, learn_skeleton
 from recon.projection import project
@@ -50,7 +51,8 @@ class SkeletonEnsemble:
         (K, M, 3) mm: each member's marker offsets, in the frame of the bone ending at the
         marker's joint.
     frame_counts
-        (K, F): how often each labelled frame was drawn for each member (each row sums to F).
+        (K, F): how often each of the labels run's F frames was drawn for each member (frames
+        without any label are never drawn; each row sums to the number of frames with labels).
     seed
         Seed of the resampling (``numpy.random.default_rng``).
     rmse_px
@@ -76,13 +78,17 @@ class SkeletonEnsemble:
         k = len(lengths)
         if offsets.ndim != 3 or offsets.shape[0] != k or offsets.shape[2] != 3:
             raise ValueError(f"marker_offsets: expected ({k}, marker, 3) mm; got shape {offsets.shape}")
-        if counts.ndim != 2 or counts.shape[0] != k or (counts.sum(axis=1) != counts.shape[1]).any():
-            raise ValueError(f"frame_counts: expected ({k}, frame) counts whose rows sum to the number of "
-                             f"frames; got shape {counts.shape}")
+        sums = counts.sum(axis=1) if counts.ndim == 2 else np.zeros(0)
+        if counts.ndim != 2 or counts.shape[0] != k or (counts < 0).any() or (sums != sums[0]).any() \
+                or sums[0] < 1:
+            raise ValueError(f"frame_counts: expected ({k}, frame) non-negative counts whose rows all sum to the "
+                             f"number of labelled frames; got shape {counts.shape}")
         if rmse.shape != (k,):
             raise ValueError(f"rmse_px: expected ({k},) px; got shape {rmse.shape}")
-        if not (np.isfinite(lengths).all() and np.isfinite(offsets).all()):
-            raise ValueError("group_lengths, marker_offsets: expected finite mm values")
+        for key, data in (("group_lengths", lengths), ("marker_offsets", offsets)):
+            if not np.isfinite(data).all():
+                raise ValueError(f"{key}: expected finite mm values; found {int((~np.isfinite(data)).sum())} "
+                                 "non-finite ones")
         return cls(lengths, offsets, counts, int(seed), rmse)
 
     @property
@@ -90,16 +96,19 @@ class SkeletonEnsemble:
         return len(self.group_lengths)
 
 
-def bootstrap_frame_counts(n_frames: int, members: int, seed: int) -> np.ndarray:
+def bootstrap_frame_counts(n_frames: int, members: int, seed: int, usable: np.ndarray | None = None) -> np.ndarray:
     """(members, n_frames) int: how often each frame is drawn in each bootstrap resample.
 
-    Each resample draws ``n_frames`` frames uniformly with replacement, so each row sums to
-    ``n_frames``; the same seed gives the same resamples.
+    Each resample draws as many frames as there are usable ones (``usable``, (n_frames,) bool;
+    default all), uniformly with replacement among them, so each row sums to that number and
+    unusable frames are never drawn; the same seed gives the same resamples.
     """
-    if n_frames < 1 or members < 1:
-        raise ValueError(f"need at least one frame and one member; got {n_frames} frames, {members} members")
+    pool = np.arange(n_frames) if usable is None else np.flatnonzero(np.asarray(usable, dtype=bool))
+    if len(pool) < 1 or members < 1:
+        raise ValueError(f"need at least one usable frame and one member; got {len(pool)} of {n_frames} frames, "
+                         f"{members} members")
     rng = np.random.default_rng(seed)
-    return np.stack([np.bincount(rng.integers(0, n_frames, n_frames), minlength=n_frames)
+    return np.stack([np.bincount(pool[rng.integers(0, len(pool), len(pool))], minlength=n_frames)
                      for _ in range(members)])
 
 
@@ -123,23 +132,41 @@ def learn_skeleton_ensemble(skeleton: Skeleton, cameras: CameraSet, frames: np.n
     Returns
     -------
     SkeletonEnsemble
+        Of the members whose fit succeeded (a failed one is logged and left out).
+
+    Raises
+    ------
+    NumericalError
+        If every member's fit failed (each one's reason in the message).
     """
     uv = np.asarray(uv, dtype=float)
-    counts = bootstrap_frame_counts(len(uv), members, seed)
-    lengths, offsets, rmse = [], [], []
+    labelled = np.isfinite(uv[..., 0]).any(axis=(1, 2))
+    if labelled.sum() == 1:
+        log.warning("only one labelled frame: every bootstrap resample repeats it, the members equal the "
+                    "skeleton learned from it and their spread says nothing about its uncertainty")
+    counts = bootstrap_frame_counts(len(uv), members, seed, usable=labelled)
+    lengths, offsets, rmse, kept, failures = [], [], [], [], []
     for k, row in enumerate(counts):
         if member_progress is not None:
             member_progress(k + 1, members)
         pick = np.repeat(np.arange(len(uv)), row)
         # a frame drawn twice is fitted as two frames with the same labels: positions, not frame numbers
-        learned = learn_skeleton(skeleton, cameras, np.arange(len(pick)), uv[pick], species=species,
-                                 weight_g=weight_g, options=options, progress=progress)
+        try:
+            learned = learn_skeleton(skeleton, cameras, np.arange(len(pick)), uv[pick], species=species,
+                                     weight_g=weight_g, options=options, progress=progress)
+        except LabError as error:
+            log.warning("ensemble member %d of %d failed and is left out: %s", k + 1, members, error)
+            failures.append(f"member {k + 1}: {error}")
+            continue
         log.info("ensemble member %d of %d: RMS %.3f px over %d labels", k + 1, members, learned.overall.rmse,
                  learned.overall.count)
         lengths.append(learned.group_lengths)
         offsets.append(learned.marker_offsets)
         rmse.append(learned.overall.rmse)
-    return SkeletonEnsemble.create(np.stack(lengths), np.stack(offsets), counts, seed, np.array(rmse))
+        kept.append(k)
+    if not kept:
+        raise NumericalError("every bootstrap skeleton failed: " + "; ".join(failures))
+    return SkeletonEnsemble.create(np.stack(lengths), np.stack(offsets), counts[kept], seed, np.array(rmse))
 
 
 def mixture_moments(means: np.ndarray, stds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -167,7 +194,10 @@ def pool_segments(parts: list[SegmentResult], cameras: CameraSet) -> SegmentResu
     Members whose segment failed are left out (and logged); if the main skeleton's failed,
     the pooled segment is that failure. The state, covariance, noise and EM traces are the
     main skeleton's; joints, markers and angles are the mixture of the members that
-    succeeded, and the markers' reprojection is that of the mixture's mean markers.
+    succeeded (``skeletons`` says how many), and the markers' reprojection is that of the
+    mixture's mean markers. The angles are pooled as Rodrigues vectors, component by
+    component: sound for the small spreads between skeletons fitted to the same animal, not
+    for members whose rotations straddle +-pi.
     """
     main = parts[0]
     if main.error is not None:
@@ -183,7 +213,8 @@ def pool_segments(parts: list[SegmentResult], cameras: CameraSet) -> SegmentResu
     reprojected = project(markers, cameras).transpose(0, 2, 1, 3)
     wall = float(sum(p.wall_time_s for p in parts))
     return dataclasses.replace(main, joints=joints, joint_std=joint_std, markers=markers, rotations=rotations,
-                               rotation_std=rotation_std, reprojected_px=reprojected, wall_time_s=wall)
+                               rotation_std=rotation_std, reprojected_px=reprojected, wall_time_s=wall,
+                               skeletons=len(good))
 
 
 def iter_pooled_segments(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarray, uv: np.ndarray,
@@ -204,9 +235,13 @@ def iter_pooled_segments(skeleton: Skeleton, cameras: CameraSet, frames: np.ndar
     ------
     SegmentResult
         Pooled by :func:`pool_segments` (with ``S = 1`` exactly ``iter_segments``' own); only
-        ``S`` segments are held at a time.
+        ``S`` segments are held at a time. A member that raises is logged and left out of the
+        remaining segments; only the main skeleton's errors propagate.
     """
     lengths, offsets = np.asarray(group_lengths, float), np.asarray(marker_offsets, float)
+    if lengths.ndim != 2 or offsets.ndim != 3 or len(lengths) != len(offsets) or len(lengths) < 1:
+        raise ValueError(f"expected (S, G) group lengths and (S, M, 3) marker offsets for S >= 1 skeletons; got "
+                         f"shapes {lengths.shape} and {offsets.shape}")
     count = len(lengths)
     if count == 1:                                  # one skeleton: nothing to pool
         yield from iter_segments(skeleton, cameras, frames, uv, confidence, lengths[0], offsets[0], options=options,
@@ -222,7 +257,18 @@ def iter_pooled_segments(skeleton: Skeleton, cameras: CameraSet, frames: np.ndar
                 progress(f"skeleton {s + 1} of {count}: {stage}", done, total)
         return member
 
-    runs = [iter_segments(skeleton, cameras, frames, uv, confidence, lengths[s], offsets[s], options=options,
-                          progress=reporter(s)) for s in range(count)]
-    for parts in zip(*runs, strict=True):
-        yield pool_segments(list(parts), cameras)
+    main = iter_segments(skeleton, cameras, frames, uv, confidence, lengths[0], offsets[0], options=options,
+                         progress=progress)
+    members: dict[int, Iterator[SegmentResult]] = {
+        s: iter_segments(skeleton, cameras, frames, uv, confidence, lengths[s], offsets[s], options=options,
+                         progress=reporter(s)) for s in range(1, count)}
+    for segment in main:
+        parts = [segment]
+        for s in list(members):
+            try:
+                parts.append(next(members[s]))
+            except Exception as error:     # a member's failure must not cost the main skeleton's result
+                log.warning("ensemble skeleton %d of %d failed at frames %d-%d and is left out from here on: %s",
+                            s + 1, count, frames[segment.start], frames[segment.stop - 1], error)
+                del members[s]
+        yield pool_segments(parts, cameras)

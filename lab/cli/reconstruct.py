@@ -123,6 +123,11 @@ def _report(outcome) -> None:
     if outcome.skeleton_members > 1:
         out.print(f"  pooled over {outcome.skeleton_members} skeletons (the run's and its bootstrap ensemble): "
                   "the SDs include the skeleton's uncertainty", markup=False, highlight=False, soft_wrap=True)
+        for s in segments:
+            if not s.error and s.skeletons < outcome.skeleton_members:
+                out.print(f"  frames {s.start_frame}-{s.stop_frame - 1}: only {s.skeletons} of "
+                          f"{outcome.skeleton_members} skeletons pooled (the others failed; see the log)",
+                          markup=False, highlight=False, soft_wrap=True)
     if outcome.missing_markers:
         out.print(f"  markers without detections (model only): {', '.join(outcome.missing_markers)}",
                   markup=False, highlight=False, soft_wrap=True)

@@ -76,6 +76,8 @@ class SegmentSummary:
         Its time.
     error
         None, or why it failed.
+    skeletons
+        Skeletons pooled into its joints and SDs (fewer than asked when some failed).
     """
 
     start_frame: int
@@ -84,6 +86,7 @@ class SegmentSummary:
     converged: bool
     wall_time_s: float
     error: str | None
+    skeletons: int = 1
 
 
 @dataclass(frozen=True, eq=False)
@@ -114,7 +117,8 @@ class ReconstructionOutcome:
     missing_markers
         Markers of the skeleton the detections do not have (reconstructed from the model alone).
     skeleton_members
-        Skeletons pooled: 1, or 1 + the skeleton run's ensemble members.
+        Skeletons asked to be pooled: 1, or 1 + the skeleton run's ensemble members (each
+        segment's ``skeletons`` says how many were).
     """
 
     run: str
@@ -217,8 +221,8 @@ def _read_inputs(session: Session, path: Path, detections_path: str, skeleton_pa
     if with_ensemble:
         try:
             ensemble = read_skeleton_ensemble(session, skeleton_path.rsplit("/", 1)[1])
-        except InputDataError as exc:
-            raise InputDataError(f"{path}:{exc}") from None
+        except InputDataError as exc:          # its message names the file, the run and the array
+            raise InputDataError(str(exc)) from None
         if ensemble is not None and (ensemble.group_lengths.shape[1:] != np.shape(lengths)
                                      or ensemble.marker_offsets.shape[1:] != np.shape(offsets)):
             raise InputDataError(f"{path}:{skeleton_path}/ensemble: expected members of shapes "
@@ -368,7 +372,8 @@ def reconstruct_session(session_path: str | os.PathLike[str], *, detections_run:
                     errors.append(used)
                     summaries.append(SegmentSummary(int(inputs.frames[segment.start]),
                                                     int(inputs.frames[segment.stop - 1]) + 1, segment.iterations,
-                                                    segment.converged, segment.wall_time_s, segment.error))
+                                                    segment.converged, segment.wall_time_s, segment.error,
+                                                    segment.skeletons))
                 failed = [s for s in summaries if s.error]
                 if len(failed) == len(summaries):
                     raise NumericalError(f"reconstruction of {path}:{detections_path} failed in every segment, "

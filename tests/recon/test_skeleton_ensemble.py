@@ -13,8 +13,9 @@ from detect.session_io import read_detections
 from lab.cli.main import run
 from lab.session import Session
 from lab.workflows.alignment import align_detections
+from recon.camera import CameraSet
 from recon.projection import project
-from recon.reconstruct import ReconstructionOptions, reconstruct
+from recon.reconstruct import ReconstructionOptions, SegmentResult, reconstruct
 from recon.reconstruction_io import read_reconstruction
 from recon.session_io import read_calibration
 from recon.skeleton import load_skeleton
@@ -23,6 +24,7 @@ from recon.skeleton_ensemble import (
     bootstrap_frame_counts,
     iter_pooled_segments,
     mixture_moments,
+    pool_segments,
 )
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -36,7 +38,7 @@ def test_bootstrap_resamples_draw_every_frame_count_with_replacement() -> None:
     assert not np.array_equal(counts, bootstrap_frame_counts(50, 200, seed=4))
     # with replacement: a frame is left out of a resample with probability (1 - 1/50)^50 = 0.364
     assert (counts == 0).mean() == pytest.approx((1 - 1 / 50) ** 50, abs=0.02)
-    with pytest.raises(ValueError, match="at least one frame"):
+    with pytest.raises(ValueError, match="at least one usable frame"):
         bootstrap_frame_counts(0, 2, seed=0)
 
 
@@ -56,10 +58,75 @@ def test_an_ensemble_with_inconsistent_arrays_is_refused() -> None:
     assert SkeletonEnsemble.create(lengths, offsets, counts, 1, rmse).members == 2
     with pytest.raises(ValueError, match="marker_offsets"):
         SkeletonEnsemble.create(lengths, offsets[:1], counts, 1, rmse)
+    uneven = counts.copy()
+    uneven[1, 0] = 2
     with pytest.raises(ValueError, match="frame_counts"):
-        SkeletonEnsemble.create(lengths, offsets, counts * 2, 1, rmse)
-    with pytest.raises(ValueError, match="finite"):
+        SkeletonEnsemble.create(lengths, offsets, uneven, 1, rmse)
+    with pytest.raises(ValueError, match="group_lengths: expected finite"):
         SkeletonEnsemble.create(lengths * np.nan, offsets, counts, 1, rmse)
+
+
+def test_resamples_draw_only_labelled_frames() -> None:
+    usable = np.zeros(30, dtype=bool)
+    usable[[2, 7, 11]] = True
+    counts = bootstrap_frame_counts(30, 50, seed=1, usable=usable)
+    assert (counts.sum(axis=1) == 3).all() and (counts[:, ~usable] == 0).all()
+    with pytest.raises(ValueError, match="usable frame"):
+        bootstrap_frame_counts(30, 2, seed=1, usable=np.zeros(30, dtype=bool))
+
+
+def _segment(start: int, stop: int, value: float, *, error: str | None = None) -> SegmentResult:
+    """A synthetic segment of 2 joints, 1 bone, 3 markers, 2 cameras: every coordinate = ``value``."""
+    k = stop - start
+    full = np.full
+    return SegmentResult(start, stop, full((k, 4), value), full((k, 4, 4), 0.1), full((k, 2, 3), value),
+                         full((k, 2, 3), 1.0), full((k, 3, 3), value), full((k, 1, 3), value), full((k, 1, 3), 0.1),
+                         full((k, 2, 3, 2), np.nan), None, np.zeros(12, bool), np.zeros(0), np.zeros(0), 3, True,
+                         1.0, error)
+
+
+def test_pool_segments_leaves_out_failed_members(simulated: Path) -> None:
+    with Session.open(simulated) as s:
+        cameras = CameraSet.create(list(read_calibration(s, "truth"))[:2])
+    pooled = pool_segments([_segment(0, 4, 10.0), _segment(0, 4, 0.0, error="frames 0-3: boom"),
+                            _segment(0, 4, 14.0)], cameras)
+    assert pooled.skeletons == 2 and pooled.error is None and pooled.iterations == 3
+    assert pooled.joints == pytest.approx(np.full((4, 2, 3), 12.0))
+    assert pooled.joint_std == pytest.approx(np.full((4, 2, 3), np.sqrt(1.0 + 4.0)))   # within 1, between 4
+    assert pooled.state_mean == pytest.approx(np.full((4, 4), 10.0))                    # the main skeleton's
+    # a failed main skeleton is the segment's failure, whatever the members did
+    failed = pool_segments([_segment(0, 4, np.nan, error="frames 0-3: main"), _segment(0, 4, 1.0)], cameras)
+    assert failed.error == "frames 0-3: main" and failed.skeletons == 1
+
+
+def test_a_member_that_raises_is_dropped_and_the_main_result_kept(monkeypatch, simulated: Path) -> None:
+    import recon.skeleton_ensemble as ensemble_module
+
+    with Session.open(simulated) as s:
+        cameras = CameraSet.create(list(read_calibration(s, "truth"))[:2])
+    calls: list[tuple[str, int, int]] = []
+
+    def fake_iter_segments(skeleton, cameras, frames, uv, confidence, lengths, offsets, *, options, progress):
+        for index, (a, b) in enumerate([(0, 4), (4, 8)]):
+            if progress is not None:
+                progress("segment", index, 2)
+                progress("EM", 1, 100)
+            if lengths[0] == 3.0 and index == 1:
+                raise RuntimeError("member 3 broke")
+            yield _segment(a, b, float(lengths[0]))
+
+    monkeypatch.setattr(ensemble_module, "iter_segments", fake_iter_segments)
+    lengths = np.array([[1.0], [2.0], [3.0]])
+    out = list(iter_pooled_segments(None, cameras, np.arange(8), None, None, lengths, np.zeros((3, 1, 3)),
+                                    progress=lambda *call: calls.append(call)))
+    assert [p.skeletons for p in out] == [3, 2]
+    assert out[0].joints == pytest.approx(np.full((4, 2, 3), 2.0))     # mean of 1, 2, 3
+    assert out[1].joints == pytest.approx(np.full((4, 2, 3), 1.5))     # mean of 1, 2
+    # the main skeleton's stages as they are, the others' EM as "skeleton s of S: EM", no member segments
+    assert ("segment", 0, 2) in calls and ("EM", 1, 100) in calls and ("skeleton 2 of 3: EM", 1, 100) in calls
+    assert sum(c[0] == "segment" for c in calls) == 2
+    with pytest.raises(ValueError, match="skeletons"):
+        next(iter_pooled_segments(None, cameras, np.arange(8), None, None, np.ones(3), np.zeros((3, 1, 3))))
 
 
 @pytest.fixture(scope="module")
@@ -132,6 +199,7 @@ def test_learn_an_ensemble_and_reconstruct_with_it(simulated: Path, capsys: pyte
         pooled, alone = read_reconstruction(s, "pooled"), read_reconstruction(s, "alone")
         pooled_attrs, alone_attrs = s.read_attrs("/reconstruction/pooled"), s.read_attrs("/reconstruction/alone")
     assert pooled_attrs["skeleton_members"] == 3 and "mixture of 3 reconstructions" in pooled_attrs["uncertainty"]
+    assert [segment.skeletons for segment in pooled.segments] == [3]
     assert alone_attrs["skeleton_members"] == 1 and "given the skeleton run" in alone_attrs["uncertainty"]
     assert np.median(pooled.joint_std) > np.median(alone.joint_std)
     assert np.array_equal(pooled.state_mean, alone.state_mean)     # the main skeleton's latent state
@@ -148,7 +216,8 @@ def test_a_damaged_ensemble_is_refused_before_anything_is_written(simulated: Pat
     before = hashlib.sha256(path.read_bytes()).hexdigest()
     assert run(["reconstruct", str(path), "--skeleton", "damaged", "--stop", "20", "--max-iterations", "1"]) == 5
     err = " ".join(capsys.readouterr().err.split())
-    assert "/skeleton/damaged/ensemble" in err and "finite" in err and "Traceback" not in err
+    assert f"{path}:/skeleton/damaged/ensemble/marker_offsets: expected finite mm values" in err
+    assert err.count(str(path)) == 1 and "Traceback" not in err
     assert hashlib.sha256(path.read_bytes()).hexdigest() == before
     # without the ensemble the run's own skeleton still reconstructs
     assert run(["-q", "reconstruct", str(path), "--skeleton", "damaged", "--stop", "20", "--max-iterations", "1",
