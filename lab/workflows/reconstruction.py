@@ -219,10 +219,8 @@ def _read_inputs(session: Session, path: Path, detections_path: str, skeleton_pa
                                  "non-finite ones")
     ensemble = None
     if with_ensemble:
-        try:
-            ensemble = read_skeleton_ensemble(session, skeleton_path.rsplit("/", 1)[1])
-        except InputDataError as exc:          # its message names the file, the run and the array
-            raise InputDataError(str(exc)) from None
+        # an InputDataError from here names the file, the run and the array
+        ensemble = read_skeleton_ensemble(session, skeleton_path.rsplit("/", 1)[1])
         if ensemble is not None and (ensemble.group_lengths.shape[1:] != np.shape(lengths)
                                      or ensemble.marker_offsets.shape[1:] != np.shape(offsets)):
             raise InputDataError(f"{path}:{skeleton_path}/ensemble: expected members of shapes "
