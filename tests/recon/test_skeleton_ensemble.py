@@ -223,3 +223,34 @@ def test_a_damaged_ensemble_is_refused_before_anything_is_written(simulated: Pat
     assert run(["-q", "reconstruct", str(path), "--skeleton", "damaged", "--stop", "20", "--max-iterations", "1",
                 "--no-skeleton-ensemble"]) == 0
     assert run(["learn-skeleton", str(path), "--ensemble", "-1", "--name", "x"]) == 2
+
+
+def test_a_member_fit_that_fails_is_left_out(monkeypatch) -> None:
+    import types
+
+    import recon.skeleton_ensemble as ensemble_module
+    from lab.errors import NumericalError
+    from recon.skeleton_ensemble import learn_skeleton_ensemble
+
+    fits = []
+
+    def fake_learn(skeleton, cameras, frames, uv, *, species, weight_g, options, progress):
+        fits.append(len(frames))
+        if len(fits) == 2:
+            raise NumericalError("member diverged")
+        return types.SimpleNamespace(group_lengths=np.full(19, float(len(fits))), marker_offsets=np.zeros((43, 3)),
+                                     overall=types.SimpleNamespace(rmse=1.0, count=10))
+
+    monkeypatch.setattr(ensemble_module, "learn_skeleton", fake_learn)
+    uv = np.full((6, 2, 43, 2), np.nan)
+    uv[[0, 2, 3, 5], 0, 0] = 100.0                        # frames 1 and 4 have no label
+    ensemble = learn_skeleton_ensemble(None, None, np.arange(6), uv, members=3, seed=2, species="rat",
+                                       weight_g=300.0)
+    assert ensemble.members == 2 and fits == [4, 4, 4]     # each resample draws the 4 labelled frames
+    assert ensemble.group_lengths[:, 0].tolist() == [1.0, 3.0]
+    expected = bootstrap_frame_counts(6, 3, seed=2, usable=np.isfinite(uv[..., 0]).any(axis=(1, 2)))
+    assert np.array_equal(ensemble.frame_counts, expected[[0, 2]])
+    monkeypatch.setattr(ensemble_module, "learn_skeleton", lambda *a, **k: (_ for _ in ()).throw(
+        NumericalError("no")))
+    with pytest.raises(NumericalError, match="every bootstrap skeleton failed: member 1: no; member 2: no"):
+        learn_skeleton_ensemble(None, None, np.arange(6), uv, members=2, seed=2, species="rat", weight_g=300.0)
