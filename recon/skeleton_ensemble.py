@@ -192,7 +192,7 @@ def pool_segments(parts: list[SegmentResult], cameras: CameraSet) -> SegmentResu
     """One segment from the same segment reconstructed with several skeletons (the main first).
 
     Members whose segment failed are left out (and logged); if the main skeleton's failed,
-    the pooled segment is that failure. The state, covariance, noise and EM traces are the
+    the pooled segment is that failure, and a single part is returned as it is. The state, covariance, noise and EM traces are the
     main skeleton's; joints, markers and angles are the mixture of the members that
     succeeded (``skeletons`` says how many), and the markers' reprojection is that of the
     mixture's mean markers. The angles are pooled as Rodrigues vectors, component by
@@ -200,7 +200,7 @@ def pool_segments(parts: list[SegmentResult], cameras: CameraSet) -> SegmentResu
     for members whose rotations straddle +-pi.
     """
     main = parts[0]
-    if main.error is not None:
+    if main.error is not None or len(parts) == 1:      # a failure, or one skeleton: nothing to pool
         return main
     good = [p for p in parts if p.error is None]
     if len(good) < len(parts):
@@ -243,10 +243,6 @@ def iter_pooled_segments(skeleton: Skeleton, cameras: CameraSet, frames: np.ndar
         raise ValueError(f"expected (S, G) group lengths and (S, M, 3) marker offsets for S >= 1 skeletons; got "
                          f"shapes {lengths.shape} and {offsets.shape}")
     count = len(lengths)
-    if count == 1:                                  # one skeleton: nothing to pool
-        yield from iter_segments(skeleton, cameras, frames, uv, confidence, lengths[0], offsets[0], options=options,
-                                 progress=progress)
-        return
 
     def reporter(s: int) -> ReconstructionProgress | None:
         if progress is None or s == 0:
@@ -257,11 +253,9 @@ def iter_pooled_segments(skeleton: Skeleton, cameras: CameraSet, frames: np.ndar
                 progress(f"skeleton {s + 1} of {count}: {stage}", done, total)
         return member
 
-    main = iter_segments(skeleton, cameras, frames, uv, confidence, lengths[0], offsets[0], options=options,
-                         progress=progress)
-    members: dict[int, Iterator[SegmentResult]] = {
-        s: iter_segments(skeleton, cameras, frames, uv, confidence, lengths[s], offsets[s], options=options,
-                         progress=reporter(s)) for s in range(1, count)}
+    main, *others = [iter_segments(skeleton, cameras, frames, uv, confidence, lengths[s], offsets[s],
+                                   options=options, progress=reporter(s)) for s in range(count)]
+    members: dict[int, Iterator[SegmentResult]] = dict(enumerate(others, start=1))
     for segment in main:
         parts = [segment]
         for s in list(members):
