@@ -4,7 +4,9 @@ Variants (acm-model.md section 6):
 
 ``acm``
     Joint angle limits (erf-mapped latent state) + temporal model: the unscented RTS smoother
-    with EM-learned noise (:mod:`recon.unscented`, :mod:`recon.em`).
+    with EM-learned noise (:mod:`recon.unscented`, :mod:`recon.em`); by default the reported
+    posterior is one more smoothing pass with EM's noise that linearises the measurement
+    about the unscented pass's posterior (:mod:`recon.posterior_linearisation`).
 ``temporal``
     The smoother with every joint limit relaxed to +-180 degrees.
 ``joint-angle``
@@ -46,6 +48,7 @@ from recon.em import EMOptions, expectation_maximisation
 from recon.latent import PoseSpace
 from recon.measurement import MarkerObservationModel
 from recon.posefit import PoseFitOptions, fit_poses
+from recon.posterior_linearisation import posterior_linearised_smooth
 from recon.projection import project
 from recon.skeleton import Skeleton
 from recon.triangulation import triangulate
@@ -56,6 +59,8 @@ log = logging.getLogger(__name__)
 Variant = Literal["acm", "temporal", "joint-angle", "naive", "surface"]
 VARIANTS: tuple[str, ...] = ("acm", "temporal", "joint-angle", "naive", "surface")
 TEMPORAL_VARIANTS = ("acm", "temporal")
+FinalPass = Literal["linearised", "unscented"]
+FINAL_PASSES: tuple[str, ...] = ("linearised", "unscented")
 #: progress(stage, done, total)
 ReconstructionProgress = Callable[[str, int, int], None]
 F64 = torch.float64
@@ -84,6 +89,12 @@ class ReconstructionOptions:
         smooths the segment as one chain. Batching amortises the per-step cost.
     uncertainty_chunk
         Frames per batch when pushing sigma points through forward kinematics.
+    final_pass
+        The temporal variants' last smoothing pass with EM's parameters:
+        ``"linearised"`` (default) linearises the measurement about the unscented pass's
+        smoothed posterior (:mod:`recon.posterior_linearisation`), which removes the
+        unscented update's bias where the prediction is wide; ``"unscented"`` reports the
+        unscented pass itself (acm-model.md section 6 as written).
     """
 
     variant: Variant = "acm"
@@ -95,8 +106,11 @@ class ReconstructionOptions:
     chain_frames: int = 0
     chain_overlap: int = 30
     uncertainty_chunk: int = 250
+    final_pass: FinalPass = "linearised"
 
     def __post_init__(self) -> None:
+        if self.final_pass not in FINAL_PASSES:
+            raise ValueError(f"final_pass must be one of {', '.join(FINAL_PASSES)}; got {self.final_pass!r}")
         if self.variant not in VARIANTS:
             raise ValueError(f"variant must be one of {', '.join(VARIANTS)}; got {self.variant!r}")
         if self.segment_frames < 2 or self.overlap_frames < 0:
@@ -357,7 +371,11 @@ def _temporal_segment(problem: _SegmentProblem, owned: slice, options: Reconstru
 
     with torch.no_grad():
         result = expectation_maximisation(measure, y, observed, initial, options.em, em_progress, real)
-    smoothed = result.smoothed
+        smoothed = result.smoothed
+        if options.final_pass == "linearised":
+            if progress is not None:
+                progress("final pass", 0, 1)
+            smoothed = posterior_linearised_smooth(measure, y, observed, result.parameters, smoothed)
     n = model.n_state
     mean = torch.empty(T, n, dtype=F64)
     covariance = torch.empty(T, n, n, dtype=F64)

@@ -23,6 +23,13 @@ class Variant(str, Enum):
     surface = "surface"
 
 
+class FinalPass(str, Enum):
+    """The temporal variants' last smoothing pass (kept equal to ``recon.reconstruct.FINAL_PASSES`` by a test)."""
+
+    linearised = "linearised"
+    unscented = "unscented"
+
+
 class StopRule(str, Enum):
     """EM's stopping rules (:class:`recon.em.EMOptions`)."""
 
@@ -50,6 +57,11 @@ def reconstruct(
                                                 "reference's rule) or the log-likelihood change little.")
                          ] = StopRule.parameters,
     max_iterations: Annotated[int, typer.Option("--max-iterations", min=1, help="EM iteration cap.")] = 100,
+    final_pass: Annotated[FinalPass, typer.Option("--final-pass", help="acm, temporal: the last smoothing pass "
+                                                  "with EM's noise. linearised: linearise the measurement about "
+                                                  "the unscented pass's posterior (removes the unscented update's "
+                                                  "bias at coarse time steps); unscented: report the unscented "
+                                                  "pass itself.")] = FinalPass.linearised,
     segment_frames: Annotated[int, typer.Option("--segment-frames", min=2,
                                                 help="Frames per segment (bounds memory; EM per segment).")] = 5000,
     chain_frames: Annotated[int, typer.Option("--chain-frames", min=0,
@@ -74,7 +86,8 @@ def reconstruct(
 
     options = ReconstructionOptions(variant=variant.value, confidence_threshold=threshold,
                                     em=EMOptions(stop=stop_rule.value, max_iterations=max_iterations),
-                                    segment_frames=segment_frames, chain_frames=chain_frames)
+                                    segment_frames=segment_frames, chain_frames=chain_frames,
+                                    final_pass=final_pass.value)
     err = consoles.stderr()
     with Progress(TextColumn("{task.description}"), BarColumn(bar_width=None), TimeElapsedColumn(), console=err,
                   transient=True) as bar:

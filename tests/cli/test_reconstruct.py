@@ -371,3 +371,31 @@ def test_markers_without_detections_are_named(session: Path, capsys: pytest.Capt
     with Session.open(session) as s:
         assert s.read_attrs("/reconstruction/surface")["missing_markers"] == ["ankle_L"]
         assert np.isnan(s.read_array("/reconstruction/surface/markers").data[:, 0]).all()
+
+
+def test_the_cli_offers_the_algorithms_final_passes() -> None:
+    from lab.cli.reconstruct import FinalPass
+    from recon.reconstruct import FINAL_PASSES
+
+    assert tuple(v.value for v in FinalPass) == FINAL_PASSES
+
+
+def test_the_final_pass_is_selectable_recorded_and_the_linearised_one_is_closer(
+        session: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Every 3rd frame (wide predictions): both passes land near the truth, the linearised one
+    (the default) closer; each run records which pass it reports; a bad value exits 2."""
+    assert run(["-q", "reconstruct", str(session), "--step", "3", "--name", "lin"]) == 0
+    assert run(["-q", "reconstruct", str(session), "--step", "3", "--name", "ukf", "--final-pass", "unscented"]) == 0
+    with Session.open(session) as s:
+        truth = s.read_array("/ground_truth/sim/joints").data
+        runs = {name: read_reconstruction(s, name) for name in ("lin", "ukf")}
+        attrs = {name: s.read_attrs(f"/reconstruction/{name}") for name in ("lin", "ukf")}
+    assert str(attrs["lin"]["final_pass"]).startswith("linearised")
+    assert str(attrs["ukf"]["final_pass"]).startswith("unscented")
+    errors = {name: np.linalg.norm(r.joints - truth[r.frames], axis=-1) for name, r in runs.items()}
+    assert np.median(errors["ukf"]) < 3.0
+    assert np.median(errors["lin"]) < np.median(errors["ukf"])
+    assert np.isfinite(runs["lin"].joint_std).all() and (runs["lin"].joint_std > 0).all()
+    capsys.readouterr()
+    assert run(["reconstruct", str(session), "--final-pass", "extended", "--name", "bad"]) == 2
+    assert "Traceback" not in capsys.readouterr().err

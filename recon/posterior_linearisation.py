@@ -1,0 +1,244 @@
+"""A final smoothing pass that linearises the measurement about the smoothed posterior.
+
+The unscented filter (:mod:`recon.unscented`) linearises ``h`` over the sigma points of each
+frame's PREDICTION ``N(m_t-1, P_t-1 + Q)``. When that prediction is wide (a coarse time
+step, a fast movement) and ``h`` is curved over it, the update is biased: the mean of ``h``
+over a wide spread of rotations is not ``h`` at the mean, and the filter moves the state
+until that mean, not ``h`` of the state, matches the detections. On the real rig at dt = 5
+this sets every reconstructed marker about 2 mm off the triangulated detections, in the same
+direction (``benchmarks/RESULTS.md``, "A systematic offset of the unscented pass").
+
+This pass runs once more after EM, with EM's parameters, but linearises ``h`` by statistical
+linear regression (SLR) over the cubature points of the SMOOTHED posterior
+``N(m^s_t, P^s_t)`` of the unscented pass, which is far narrower:
+
+    h(z) ~ A_t z + b_t + e,  e ~ N(0, Omega_t),
+
+with ``A_t``, ``b_t`` and ``Omega_t`` the regression's slope, intercept and residual
+covariance. A linear Kalman filter with ``R + Omega_t`` and the exact RTS smoother follow.
+This is one step of the iterated posterior-linearisation smoother (García-Fernández,
+Svensson, Morelande and Särkkä, "Posterior linearization filter", IEEE TSP 2015 and the
+smoother of 2017). With a linear ``h`` it is the Kalman filter and RTS smoother exactly.
+
+For the cubature points ``m +- sqrt(n) L e_i`` the regression has a closed form. With
+``D_i = h(m + sqrt(n) L e_i) - h(m - sqrt(n) L e_i)`` and ``S_i = (h(+) + h(-)) / 2 - mean``:
+
+    A = D^T L^-1 / (2 sqrt(n)),   b = mean - A m,   Omega = (1 / n) sum_i S_i S_i^T,
+
+so ``Omega`` has rank <= n and the innovation covariance ``A P A^T + Omega + R`` keeps the
+low-rank-plus-diagonal form that the filter's information-form update needs (no d x d
+matrix is formed or inverted).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import torch
+
+from lab.errors import NumericalError
+from recon.unscented import (
+    FilterResult,
+    MeasurementFunction,
+    NoiseParameters,
+    SmootherResult,
+    cubature_points,
+    information_update,
+    robust_cholesky,
+    rts_smoother,
+    symmetrise,
+)
+
+log = logging.getLogger(__name__)
+
+#: frames whose linearisation is computed at once (bounds memory: ~ chunk * n * d * 3 floats)
+LINEARISATION_CHUNK = 250
+
+
+@dataclass(frozen=True, eq=False)
+class Linearisation:
+    """``h(z) ~ A z + b + e``, ``e ~ N(0, E^T E)``, about one Gaussian per frame.
+
+    Attributes
+    ----------
+    slope
+        (..., d, n) ``A``.
+    intercept
+        (..., d) ``b``.
+    residual_factor
+        (..., n, d) ``E``: the residual covariance is ``Omega = E^T E``.
+    finite
+        (..., d) bool: False where ``h`` was not finite at one of the cubature points (a
+        marker behind a camera); those entries must not be used.
+    """
+
+    slope: torch.Tensor
+    intercept: torch.Tensor
+    residual_factor: torch.Tensor
+    finite: torch.Tensor
+
+
+def statistical_linearisation(measure: MeasurementFunction, mean: torch.Tensor, factor: torch.Tensor
+                              ) -> Linearisation:
+    """Statistical linear regression of ``h`` over the cubature points of ``N(mean, L L^T)``.
+
+    Parameters
+    ----------
+    measure
+        ``h``: (N, n) states -> (N, d) observations, batched over N.
+    mean
+        (..., n) the Gaussian's mean (normalised latent units).
+    factor
+        (..., n, n) a lower-triangular square root ``L`` of its covariance (invertible).
+
+    Returns
+    -------
+    Linearisation
+        The slope, intercept and residual factor per leading index; exact for a linear ``h``
+        (slope = its matrix, residual 0).
+    """
+    n = mean.shape[-1]
+    batch = mean.shape[:-1]
+    points = cubature_points(mean, factor)                                   # (..., 2n, n)
+    values = measure(points.reshape(-1, n)).reshape(*batch, 2 * n, -1)     # (..., 2n, d)
+    finite = torch.isfinite(values).all(-2)                                  # (..., d)
+    values = torch.where(finite.unsqueeze(-2), values, 0.0)
+    plus, minus = values[..., :n, :], values[..., n:, :]                     # (..., n, d) each
+    centre = values.mean(-2)                                                 # (..., d)
+    difference = plus - minus                                                # row i: D_i
+    # A^T = L^-T D / (2 sqrt(n))
+    slope_t = torch.linalg.solve_triangular(factor.transpose(-1, -2), difference, upper=True) / (2.0 * math.sqrt(n))
+    slope = slope_t.transpose(-1, -2)                                        # (..., d, n)
+    intercept = centre - (slope @ mean.unsqueeze(-1))[..., 0]
+    residual_factor = (0.5 * (plus + minus) - centre.unsqueeze(-2)) / math.sqrt(n)
+    return Linearisation(slope, intercept, residual_factor, finite)
+
+
+def linearised_filter(linearise, observations: torch.Tensor, observed: torch.Tensor,
+                      parameters: NoiseParameters, chunk: int = LINEARISATION_CHUNK) -> FilterResult:
+    """The Kalman filter of the random walk with a per-frame linearised measurement.
+
+    Parameters
+    ----------
+    linearise
+        ``linearise(a, b)``: the :class:`Linearisation` of frames ``a .. b-1``, with a
+        leading (K, b - a) shape; called chunk by chunk, in order.
+    observations, observed
+        (K, T, d) ``y_t`` and bool: which entries are observed (others are ignored).
+    parameters
+        ``mu0, V0, Q, R``, with ``mu0`` and ``V0`` per chain (K, n) and (K, n, n).
+    chunk
+        Frames linearised at once.
+
+    Returns
+    -------
+    FilterResult
+        Index 0 is the prior state; the log-likelihood is the linearised model's.
+    """
+    y_all = torch.as_tensor(observations, dtype=torch.float64)
+    mask_all = torch.as_tensor(observed, dtype=torch.bool)
+    K, T, d = y_all.shape
+    n = parameters.n_state
+    mu0, v0 = parameters.initial_mean, parameters.initial_covariance
+    if not parameters.batched:
+        mu0, v0 = mu0.expand(K, -1), v0.expand(K, -1, -1)
+    inv_sqrt_r = parameters.observation_variance.rsqrt()
+    log_r = parameters.observation_variance.log()
+    q = parameters.transition_covariance
+    means = torch.empty(K, T + 1, n, dtype=torch.float64)
+    covariances = torch.empty(K, T + 1, n, n, dtype=torch.float64)
+    log_likelihood = torch.zeros(K, T, dtype=torch.float64)
+    m, p = mu0.clone(), symmetrise(v0)
+    means[:, 0], covariances[:, 0] = m, p
+    zeros = torch.zeros(K, n, n, dtype=torch.float64)
+    max_jitter, dropped_entries = 0.0, 0
+    for a in range(0, T, chunk):
+        b = min(T, a + chunk)
+        lin = linearise(a, b)
+        for t in range(a, b):
+            predicted = p + q
+            factor, jitter = robust_cholesky(predicted, f"linearised filter step {t + 1}")
+            max_jitter = max(max_jitter, jitter)
+            step_weight = mask_all[:, t].to(torch.float64)
+            finite = lin.finite[:, t - a]
+            dropped_entries += int((step_weight * ~finite).sum())
+            step_weight = step_weight * finite
+            if not bool(step_weight.any()):          # nothing observed: a pure prediction
+                m, p = m, symmetrise(factor @ factor.transpose(-1, -2))
+                means[:, t + 1], covariances[:, t + 1] = m, p
+                continue
+            slope = lin.slope[:, t - a]
+            y_hat = (slope @ m[..., None])[..., 0] + lin.intercept[:, t - a]
+            y_hat = torch.where(step_weight > 0, y_hat, 0.0)
+            # S = (A L)(A L)^T + E^T E + R: the columns [A L, E^T] with X = [L, 0] (X X^T = P)
+            columns = torch.cat([slope @ factor, lin.residual_factor[:, t - a].transpose(-1, -2)], dim=-1)
+            x_dev = torch.cat([factor, zeros], dim=-1)
+            y_t = torch.where(step_weight > 0, y_all[:, t], 0.0)
+            m, p, log_likelihood[:, t], jitter = information_update(
+                m, x_dev, columns, y_t - y_hat, step_weight, inv_sqrt_r, log_r, f"linearised filter step {t + 1}")
+            max_jitter = max(max_jitter, jitter)
+            means[:, t + 1], covariances[:, t + 1] = m, p
+    if dropped_entries:
+        log.warning("linearised filter: %d observed entries were dropped because a cubature point projected "
+                    "behind a camera", dropped_entries)
+    return FilterResult(means, covariances, log_likelihood, max_jitter, dropped_entries)
+
+
+def posterior_linearised_smooth(measure: MeasurementFunction, observations: torch.Tensor, observed: torch.Tensor,
+                                parameters: NoiseParameters, about: SmootherResult,
+                                chunk: int = LINEARISATION_CHUNK) -> SmootherResult:
+    """Filter and smooth once more, linearising ``h`` about the smoothed posterior ``about``.
+
+    Parameters
+    ----------
+    measure
+        ``h``: (N, n) -> (N, d).
+    observations, observed
+        ([K,] T, d) as for :func:`recon.unscented.smooth`.
+    parameters
+        The noise parameters (EM's), as for :func:`recon.unscented.smooth`.
+    about
+        A smoothed posterior of the same frames (index 0 the prior state), e.g. the
+        unscented E-step's with the same parameters.
+    chunk
+        Frames linearised at once (memory).
+
+    Returns
+    -------
+    SmootherResult
+        The linear RTS smoother's output, with the same layout as ``about``.
+
+    Raises
+    ------
+    NumericalError
+        If a covariance stays indefinite even with the largest jitter.
+    """
+    y = torch.as_tensor(observations, dtype=torch.float64)
+    mask = torch.as_tensor(observed, dtype=torch.bool)
+    single = y.ndim == 2
+    if single:
+        y, mask = y[None], mask[None]
+    centre = about.mean[None] if single else about.mean
+    spread = about.covariance[None] if single else about.covariance
+    if centre.shape[:2] != (y.shape[0], y.shape[1] + 1):
+        raise ValueError(f"the posterior to linearise about has {tuple(centre.shape[:2])} (chain, step) "
+                         f"entries; the observations need {(y.shape[0], y.shape[1] + 1)}")
+
+    def linearise(a: int, b: int) -> Linearisation:
+        factor, jitter = robust_cholesky(symmetrise(spread[:, a + 1:b + 1]), "smoothed posterior (linearisation)")
+        return statistical_linearisation(measure, centre[:, a + 1:b + 1], factor)
+
+    try:
+        filtered = linearised_filter(linearise, y, mask, parameters, chunk)
+    except torch.linalg.LinAlgError as error:
+        raise NumericalError(f"linearised final pass: {error}") from error
+    smoothed = rts_smoother(filtered, parameters.transition_covariance)
+    if single:
+        f = smoothed.filtered
+        filtered_single = FilterResult(f.mean[0], f.covariance[0], f.log_likelihood[0], f.max_jitter,
+                                       f.dropped_entries)
+        return SmootherResult(smoothed.mean[0], smoothed.covariance[0], smoothed.cross_covariance[0],
+                              filtered_single)
+    return smoothed
