@@ -216,9 +216,15 @@ class TeensyLink:
         except Exception as exc:  # serial.SerialTimeoutException / OSError
             raise HardwareError(f"{self.port}: write failed: {exc}") from exc
 
-    def _read_bytes(self) -> bytes:
+    def _bytes_waiting(self) -> int:
         try:
-            waiting = self._serial.in_waiting
+            return int(self._serial.in_waiting)
+        except Exception as exc:  # serial.SerialException / OSError: the board is gone
+            raise HardwareError(f"{self.port}: read failed: {exc}") from exc
+
+    def _read_bytes(self) -> bytes:
+        waiting = self._bytes_waiting()
+        try:
             data: bytes = self._serial.read(max(1, waiting))
         except Exception as exc:  # serial.SerialException / OSError
             raise HardwareError(f"{self.port}: read failed: {exc}") from exc
@@ -307,7 +313,7 @@ class TeensyLink:
                     self._pending = [p for p in out if p is not packet] + self._pending
                     self._check_error(packet)
             self._check_stall(now)
-            if out and not self._serial.in_waiting:
+            if out and not self._bytes_waiting():
                 return out
             if now >= deadline:
                 return out

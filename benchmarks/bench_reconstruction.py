@@ -2,9 +2,13 @@
 
 Run:
   .venv/bin/python benchmarks/bench_reconstruction.py speed      [--frames 1000 --repeats 3]
-  .venv/bin/python benchmarks/bench_reconstruction.py accuracy   [--frames 600 --seeds 3]
-  .venv/bin/python benchmarks/bench_reconstruction.py real       (needs ../shared/data)
+                                                                 [--final-passes linearised]
+  .venv/bin/python benchmarks/bench_reconstruction.py accuracy   [--frames 600 --seeds 3 --step 1]
+  .venv/bin/python benchmarks/bench_reconstruction.py real       [--variants acm naive]
+                                                                 [--final-passes linearised unscented]
+                                                                 (needs ../shared/data)
   .venv/bin/python benchmarks/bench_reconstruction.py sensitivity (needs ../shared/data)
+  .venv/bin/python benchmarks/bench_reconstruction.py offset      (needs ../shared/data)
 
 speed: full EM + final smoothing of a simulated recording (4 cameras x 43 markers) with the
 true animal, median of several runs, each in its own process (peak RSS per run); the
@@ -28,6 +32,9 @@ one second): a rough guide to how much the figure depends on which frames it poo
 
 sensitivity: the real figures of 81600-82400 at dt = 5 with several equally well fitting
 learned skeletons, and after a fixed number of EM iterations.
+
+offset: for 81600-82400 at dt = 5 and 1, each final pass's mean 3D offset from the markers
+triangulated from >= 3 confident cameras, and its mean reprojection residual per camera.
 """
 
 from __future__ import annotations
@@ -61,6 +68,8 @@ JOINT_GROUPS = {"head_spine": ("head", "spine"), "tail": ("tail",),
 #: the ACM once more with the simulated animal's TRUE bone lengths and marker offsets: what the
 #: learned skeleton's own error adds to the reconstruction error and to the SDs' miscalibration
 TRUE_SKELETON_ROW = "acm-true-skeleton"
+#: the ACM with the unscented pass itself reported (``--final-pass unscented``, acm-model.md as written)
+UNSCENTED_ROW = "acm-unscented-final-pass"
 BOOTSTRAP_BLOCK_FRAMES = 100  # one second of the real rig's 100 Hz recording
 
 
@@ -113,7 +122,8 @@ def _reference_update_seconds(model, y, observed, smoothed_mean, smoothed_cov, s
     return statistics.median(times)
 
 
-def _speed_one(frames: int, chain_frames: int, chain_overlap: int, profile: bool) -> dict:
+def _speed_one(frames: int, chain_frames: int, chain_overlap: int, profile: bool,
+               final_pass: str = "linearised") -> dict:
     import torch
 
     from recon.em import EMOptions
@@ -125,7 +135,7 @@ def _speed_one(frames: int, chain_frames: int, chain_overlap: int, profile: bool
         cameras, det, truth = _load_sim(path)
     skeleton = load_skeleton("acm-rodent")
     options = ReconstructionOptions(variant="acm", chain_frames=chain_frames, chain_overlap=chain_overlap,
-                                    em=EMOptions())
+                                    em=EMOptions(), final_pass=final_pass)
     profiler = cProfile.Profile() if profile else None
     started = time.perf_counter()
     if profiler:
@@ -136,10 +146,13 @@ def _speed_one(frames: int, chain_frames: int, chain_overlap: int, profile: bool
         profiler.disable()
     wall = time.perf_counter() - started
     seg = result.segments[0]
+    # filter + smoother passes over all frames: one per EM iteration, the final one, and the linearised one
+    e_steps = seg.iterations + 1 + (final_pass == "linearised")
     error = np.linalg.norm(result.joints - truth["joints"], axis=-1)
-    out = {"frames": frames, "chain_frames": chain_frames, "chain_overlap": chain_overlap, "wall_s": wall, "em_iterations": seg.iterations,
-           "e_steps": seg.iterations + 1, "em_wall_s": wall,
-           "ms_per_step_iteration": wall / (frames * (seg.iterations + 1)) * 1e3,
+    out = {"frames": frames, "chain_frames": chain_frames, "chain_overlap": chain_overlap, "final_pass": final_pass,
+           "wall_s": wall, "em_iterations": seg.iterations,
+           "e_steps": e_steps, "em_wall_s": wall,
+           "ms_per_step_iteration": wall / (frames * e_steps) * 1e3,
            "joint_error_median_mm": float(np.median(error)),
            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
     if profiler:
@@ -167,7 +180,8 @@ def speed(args: argparse.Namespace) -> None:
     runs = []
     for r in range(args.repeats):
         spec = json.dumps({"frames": args.frames, "chain_frames": args.chain_frames,
-                           "chain_overlap": args.chain_overlap, "profile": r == 0})
+                           "chain_overlap": args.chain_overlap, "profile": r == 0,
+                           "final_pass": args.final_passes[0]})
         done = subprocess.run([sys.executable, __file__, "one-speed", spec], capture_output=True, text=True, check=False)
         if done.returncode != 0:
             print(done.stderr[-3000:])
@@ -192,9 +206,9 @@ def _angle_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
 
 
-def _metrics(skeleton, result, truth, valid) -> dict:
-    """Accuracy figures of one reconstruction against the simulated truth."""
-    dt_ms = 1000.0 / RATE_HZ
+def _metrics(skeleton, result, truth, valid, step: int = 1) -> dict:
+    """Accuracy figures of one reconstruction against the simulated truth (every ``step``-th frame)."""
+    dt_ms = 1000.0 * step / RATE_HZ
     out: dict[str, float] = {}
     markers = np.linalg.norm(result.markers - truth["markers"], axis=-1)                    # (T, M)
     detected = valid.sum(1) >= 2                                                             # (T, M) triangulable
@@ -249,7 +263,7 @@ def within_2sd_by_group(skeleton, z: np.ndarray) -> dict[str, float]:
     return out
 
 
-def _accuracy_one(frames: int, seed: int) -> list[dict]:
+def _accuracy_one(frames: int, seed: int, step: int = 1, variants: tuple[str, ...] = VARIANTS) -> list[dict]:
     from detect.session_io import read_labels
     from lab.session import Session
     from recon.learn import learn_skeleton
@@ -264,30 +278,39 @@ def _accuracy_one(frames: int, seed: int) -> list[dict]:
         with Session.open(path) as s:
             labels = read_labels(s, "sim")
     learned = learn_skeleton(skeleton, cameras, labels.frames, labels.uv, species="rat", weight_g=300.0)
+    if step > 1:                                   # every step-th frame, as the real rig's dt = 5
+        pick = slice(None, None, step)
+        det = type(det).create(det.frames[pick], det.uv[pick], det.confidence[pick], det.camera_names,
+                               det.marker_names, model=det.model)
+        truth = {k: (v[pick] if k in ("joints", "markers", "rotations") else v) for k, v in truth.items()}
     valid = np.isfinite(det.uv[..., 0]) & (det.confidence > 0.9)
-    for variant in VARIANTS:
+    for variant in variants:
         started = time.perf_counter()
         result = reconstruct(skeleton, cameras, det.frames, det.uv, det.confidence, learned.group_lengths,
                              learned.marker_offsets, options=ReconstructionOptions(variant=variant))
-        row = {"seed": seed, "frames": frames, "variant": variant, "wall_s": time.perf_counter() - started,
-               "em_iterations": result.segments[0].iterations}
-        row.update(_metrics(skeleton, result, truth, valid))
+        row = {"seed": seed, "frames": frames, "step": step, "variant": variant,
+               "wall_s": time.perf_counter() - started, "em_iterations": result.segments[0].iterations}
+        row.update(_metrics(skeleton, result, truth, valid, step))
         rows.append(row)
-    started = time.perf_counter()
-    result = reconstruct(skeleton, cameras, det.frames, det.uv, det.confidence, truth["group_lengths"],
-                         truth["marker_offsets"], options=ReconstructionOptions(variant="acm"))
-    row = {"seed": seed, "frames": frames, "variant": TRUE_SKELETON_ROW, "wall_s": time.perf_counter() - started,
-           "em_iterations": result.segments[0].iterations}
-    row.update(_metrics(skeleton, result, truth, valid))
-    rows.append(row)
+    extra = [(UNSCENTED_ROW, learned.group_lengths, learned.marker_offsets, "unscented"),
+             (TRUE_SKELETON_ROW, truth["group_lengths"], truth["marker_offsets"], "linearised")]
+    for name, lengths, offsets, final_pass in extra:
+        started = time.perf_counter()
+        result = reconstruct(skeleton, cameras, det.frames, det.uv, det.confidence, lengths, offsets,
+                             options=ReconstructionOptions(variant="acm", final_pass=final_pass))
+        row = {"seed": seed, "frames": frames, "step": step, "variant": name,
+               "wall_s": time.perf_counter() - started, "em_iterations": result.segments[0].iterations}
+        row.update(_metrics(skeleton, result, truth, valid, step))
+        rows.append(row)
     return rows
 
 
 def accuracy(args: argparse.Namespace) -> None:
     rows = []
     for seed in range(1, args.seeds + 1):
-        done = subprocess.run([sys.executable, __file__, "one-accuracy", json.dumps({"frames": args.frames,
-                                                                                     "seed": seed})],
+        done = subprocess.run([sys.executable, __file__, "one-accuracy",
+                               json.dumps({"frames": args.frames, "seed": seed, "step": args.step,
+                                           "variants": args.variants or list(VARIANTS)})],
                               capture_output=True, text=True, check=False)
         if done.returncode != 0:
             print(done.stderr[-3000:])
@@ -296,9 +319,9 @@ def accuracy(args: argparse.Namespace) -> None:
             if line.startswith("{"):
                 rows.append(json.loads(line))
                 print(line, flush=True)
-    keys = [k for k in rows[0] if k not in ("seed", "frames", "variant")]
+    keys = [k for k in rows[0] if k not in ("seed", "frames", "step", "variant")]
     print("\nmedian over seeds:")
-    for variant in (*VARIANTS, TRUE_SKELETON_ROW):
+    for variant in (*(args.variants or VARIANTS), UNSCENTED_ROW, TRUE_SKELETON_ROW):
         sel = [r for r in rows if r["variant"] == variant]
         summary = {k: statistics.median(r.get(k, math.nan) for r in sel) for k in keys
                    if all(isinstance(r.get(k), (int, float)) for r in sel)}
@@ -339,7 +362,7 @@ def load_real(session: Path, run: str, start: int, stop: int, step: int, skeleto
 
 
 def _real_one(session: Path, run: str, start: int, stop: int, step: int, variant: str, leave_out: int | None,
-              em=None, skeleton_run: str = "learned") -> dict:
+              em=None, skeleton_run: str = "learned", final_pass: str = "linearised") -> dict:
     from recon.reconstruct import ReconstructionOptions, reconstruct
 
     skeleton, cameras, lengths, offsets, frames, uv, conf = load_real(session, run, start, stop, step, skeleton_run)
@@ -347,7 +370,9 @@ def _real_one(session: Path, run: str, start: int, stop: int, step: int, variant
     if leave_out is not None:
         used_conf[:, leave_out] = 0.0
     started = time.perf_counter()
-    options = ReconstructionOptions(variant=variant) if em is None else ReconstructionOptions(variant=variant, em=em)
+    options = ReconstructionOptions(variant=variant, final_pass=final_pass)
+    if em is not None:
+        options = ReconstructionOptions(variant=variant, em=em, final_pass=final_pass)
     result = reconstruct(skeleton, cameras, frames, uv, used_conf, lengths, offsets, options=options)
     wall = time.perf_counter() - started
     confident = np.isfinite(uv[..., 0]) & (conf > 0.9)
@@ -357,7 +382,8 @@ def _real_one(session: Path, run: str, start: int, stop: int, step: int, variant
     median_ci, p95_ci = _block_bootstrap([error[t, cams][confident[t, cams]] for t in range(len(frames))],
                                          block=max(1, round(BOOTSTRAP_BLOCK_FRAMES / step)))
     seg = result.segments[0]
-    return {"run": run, "step": step, "frames": len(frames), "variant": variant, "left_out": leave_out,
+    return {"run": run, "step": step, "frames": len(frames), "variant": variant,
+            "final_pass": final_pass if variant in ("acm", "temporal") else None, "left_out": leave_out,
             "wall_s": wall, "em_iterations": seg.iterations,
             "ms_per_step_iteration": wall / (len(frames) * (seg.iterations + 1)) * 1e3,
             "median_px": float(np.nanmedian(e)), "p95_px": float(np.nanpercentile(e, 95)), "points": int(e.size),
@@ -398,12 +424,49 @@ def real(args: argparse.Namespace) -> None:
         cases = [("labels_dlc_081600_082400", 81600, 82400), ("labels_dlc_114800_115700", 114800, 115700)]
         for run, start, stop in cases:
             for step in (5, 1):
-                for variant in ("acm", "naive"):
-                    for leave_out in (None, 0):
-                        if run.startswith("labels_dlc_114800") and leave_out is not None:
-                            continue
-                        row = _real_one(session, run, start, stop, step, variant, leave_out)
-                        print(json.dumps(row), flush=True)
+                for variant in args.variants or ["acm", "naive"]:
+                    passes = args.final_passes if variant in ("acm", "temporal") else ["linearised"]
+                    for final_pass in passes:
+                        for leave_out in (None, 0):
+                            if run.startswith("labels_dlc_114800") and leave_out is not None:
+                                continue
+                            row = _real_one(session, run, start, stop, step, variant, leave_out,
+                                            final_pass=final_pass)
+                            print(json.dumps(row), flush=True)
+
+
+def offset(args: argparse.Namespace) -> None:
+    """The systematic offset of each final pass: the mean 3D difference between the reconstructed
+    markers and the markers triangulated from the confident detections of >= 3 cameras (arena
+    frame, mm), and the mean reprojection residual per camera (px), for 81600-82400."""
+    if not DATA.exists():
+        print(f"skipped: {DATA} not found")
+        return
+    from recon.reconstruct import ReconstructionOptions, reconstruct
+    from recon.triangulation import triangulate
+
+    with tempfile.TemporaryDirectory() as tmp:
+        session = _real_session(Path(tmp))
+        for step in (5, 1):
+            skeleton, cameras, lengths, offsets, frames, uv, conf = load_real(
+                session, "labels_dlc_081600_082400", 81600, 82400, step)
+            confident = np.isfinite(uv[..., 0]) & (conf > 0.9)
+            seen = np.where(confident[..., None], uv, np.nan)
+            triangulated = triangulate(seen.transpose(0, 2, 1, 3), cameras, min_cameras=3)     # (T, M, 3)
+            for final_pass in ("unscented", "linearised"):
+                result = reconstruct(skeleton, cameras, frames, uv, conf, lengths, offsets,
+                                     options=ReconstructionOptions(final_pass=final_pass))
+                difference = result.markers - triangulated
+                both = np.isfinite(difference[..., 0])
+                residual = result.reprojected_px - uv
+                error = np.linalg.norm(residual, axis=-1)[confident]
+                print(json.dumps({
+                    "step": step, "final_pass": final_pass, "points_3d": int(both.sum()),
+                    "mean_offset_mm": np.round(difference[both].mean(0), 2).tolist(),
+                    "mean_residual_px_per_camera": [np.round(residual[:, c][confident[:, c]].mean(0), 2).tolist()
+                                                    for c in range(len(cameras))],
+                    "median_px": round(float(np.median(error)), 3),
+                    "p95_px": round(float(np.percentile(error, 95)), 2)}), flush=True)
 
 
 def sensitivity(args: argparse.Namespace) -> None:
@@ -445,21 +508,27 @@ def sensitivity(args: argparse.Namespace) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("mode", choices=("speed", "accuracy", "real", "sensitivity", "one-speed",
+    parser.add_argument("mode", choices=("speed", "accuracy", "real", "sensitivity", "offset", "one-speed",
                                                        "one-accuracy"))
     parser.add_argument("spec", nargs="?")
     parser.add_argument("--frames", type=int, default=None)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--chain-frames", type=int, default=0)
+    parser.add_argument("--step", type=int, default=1, help="accuracy: use every K-th simulated frame")
     parser.add_argument("--chain-overlap", type=int, default=30)
+    parser.add_argument("--variants", nargs="+", default=None,
+                        help="real (default acm naive), accuracy (default all): the variants to run")
+    parser.add_argument("--final-passes", nargs="+", default=["linearised", "unscented"],
+                        help="real: the temporal variants' final passes to run; speed: the first is timed")
     args = parser.parse_args()
     if args.mode == "one-speed":
         spec = json.loads(args.spec)
-        print(json.dumps(_speed_one(spec["frames"], spec["chain_frames"], spec["chain_overlap"], spec["profile"])))
+        print(json.dumps(_speed_one(spec["frames"], spec["chain_frames"], spec["chain_overlap"], spec["profile"],
+                                    spec["final_pass"])))
     elif args.mode == "one-accuracy":
         spec = json.loads(args.spec)
-        for row in _accuracy_one(spec["frames"], spec["seed"]):
+        for row in _accuracy_one(spec["frames"], spec["seed"], spec["step"], tuple(spec["variants"])):
             print(json.dumps(row), flush=True)
     elif args.mode == "speed":
         args.frames = args.frames or 1000
@@ -469,6 +538,8 @@ def main() -> None:
         accuracy(args)
     elif args.mode == "sensitivity":
         sensitivity(args)
+    elif args.mode == "offset":
+        offset(args)
     else:
         real(args)
 

@@ -7,7 +7,8 @@ It reports the joint errors and the share of true joint coordinates inside +-2 p
 (95 % would be exact), overall and per joint group.
 
 ``real``: table_2 of the published rig (skeleton from its manual labels, K more on resamples),
-81600-82400 at dt = 5 and dt = 1, all cameras and cam1 (camera 0) left out: the reprojection
+81600-82400 at dt = 5 and dt = 1, all cameras and cam1 (camera 0) left out, and 114800-115700
+at dt = 5 and dt = 1 with all cameras: the reprojection
 errors of the pooled reconstruction against those of the run's skeleton alone, through the
 same workflow as ``lab reconstruct`` (``--skeleton-ensemble`` / ``--no-skeleton-ensemble``).
 
@@ -86,19 +87,20 @@ def real(args: argparse.Namespace) -> None:
     from lab.workflows.reconstruction import reconstruct_session
     from recon.reconstruction_io import read_reconstruction
 
-    run, start, stop = "labels_dlc_081600_082400", 81600, 82400
+    cases = [("labels_dlc_081600_082400", 81600, 82400, (None, 0)),
+             ("labels_dlc_114800_115700", 114800, 115700, (None,))]
     with tempfile.TemporaryDirectory() as tmp:
         session = bench._real_session(Path(tmp))          # also learns 'learned' (no ensemble)
         started = time.perf_counter()
         learn_session_skeleton(session, name="ensemble", ensemble_members=args.members, ensemble_seed=0)
         print(json.dumps({"members": args.members, "all_fits_s": round(time.perf_counter() - started, 1)}),
               flush=True)
-        for step in (5, 1):
+        for (run, start, stop, left_out), step in ((case, step) for case in cases for step in (5, 1)):
             skeleton, cameras, _, _, frames, uv, conf = bench.load_real(session, run, start, stop, step, "ensemble")
             confident = np.isfinite(uv[..., 0]) & (conf > 0.9)
             for pooled in (False, True):
-                for leave_out in (None, 0):
-                    name = f"s{step}-{'pooled' if pooled else 'alone'}-{leave_out}"
+                for leave_out in left_out:
+                    name = f"{start}-s{step}-{'pooled' if pooled else 'alone'}-{leave_out}"
                     source = run
                     if leave_out is not None:                 # a copy of the detections without camera 0
                         source = _without_camera(session, run, cameras.names[leave_out])
@@ -109,7 +111,7 @@ def real(args: argparse.Namespace) -> None:
                         uv_hat = read_reconstruction(s, name).uv
                     cams = [leave_out] if leave_out is not None else list(range(len(cameras)))
                     e = np.linalg.norm(uv_hat - uv, axis=-1)[:, cams][confident[:, cams]]
-                    print(json.dumps({"step": step, "pooled": pooled, "left_out": leave_out,
+                    print(json.dumps({"run": run, "step": step, "pooled": pooled, "left_out": leave_out,
                                       "skeletons": outcome.skeleton_members, "median_px": round(float(np.median(e)), 3),
                                       "p95_px": round(float(np.percentile(e, 95)), 2),
                                       "wall_s": round(outcome.wall_time_s, 1)}), flush=True)

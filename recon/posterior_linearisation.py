@@ -45,7 +45,6 @@ from recon.unscented import (
     NoiseParameters,
     SmootherResult,
     cubature_points,
-    information_update,
     robust_cholesky,
     rts_smoother,
     symmetrise,
@@ -53,8 +52,10 @@ from recon.unscented import (
 
 log = logging.getLogger(__name__)
 
+_LOG_2PI = math.log(2.0 * math.pi)
+
 #: frames whose linearisation is computed at once (bounds memory: ~ chunk * n * d * 3 floats)
-LINEARISATION_CHUNK = 250
+LINEARISATION_CHUNK = 100
 
 
 @dataclass(frozen=True, eq=False)
@@ -103,8 +104,9 @@ def statistical_linearisation(measure: MeasurementFunction, mean: torch.Tensor, 
     batch = mean.shape[:-1]
     points = cubature_points(mean, factor)                                   # (..., 2n, n)
     values = measure(points.reshape(-1, n)).reshape(*batch, 2 * n, -1)     # (..., 2n, d)
-    finite = torch.isfinite(values).all(-2)                                  # (..., d)
-    values = torch.where(finite.unsqueeze(-2), values, 0.0)
+    finite = torch.isfinite(values.sum(-2))                                  # (..., d): a sum is finite iff
+    if not bool(finite.all()):                                               # every term is (no overflow here)
+        values = torch.where(finite.unsqueeze(-2), values, 0.0)
     plus, minus = values[..., :n, :], values[..., n:, :]                     # (..., n, d) each
     centre = values.mean(-2)                                                 # (..., d)
     difference = plus - minus                                                # row i: D_i
@@ -116,9 +118,83 @@ def statistical_linearisation(measure: MeasurementFunction, mean: torch.Tensor, 
     return Linearisation(slope, intercept, residual_factor, finite)
 
 
+@dataclass(frozen=True, eq=False)
+class FrameInformation:
+    """What the observations of each frame say about its state, under a linearisation.
+
+    With ``N = R + Omega`` restricted to the frame's used entries and ``u = y - b``:
+
+    Attributes
+    ----------
+    precision
+        (..., n, n) ``J = A^T N^-1 A``.
+    shift
+        (..., n) ``j = A^T N^-1 u``.
+    quadratic
+        (...) ``u^T N^-1 u``.
+    log_det
+        (...) ``log det N``.
+    count
+        (...) the number of used entries.
+    """
+
+    precision: torch.Tensor
+    shift: torch.Tensor
+    quadratic: torch.Tensor
+    log_det: torch.Tensor
+    count: torch.Tensor
+
+
+def frame_information(lin: Linearisation, y: torch.Tensor, weight: torch.Tensor,
+                      observation_variance: torch.Tensor) -> FrameInformation:
+    """:class:`FrameInformation` of a batch of frames, by Woodbury on ``N = R + E^T E``.
+
+    Parameters
+    ----------
+    lin
+        The frames' linearisations, leading shape (...).
+    y
+        (..., d) observations (any finite value where ``weight`` is 0).
+    weight
+        (..., d) 1 for a used entry, 0 for one left out (unobserved, or ``h`` not finite).
+    observation_variance
+        (d,) ``R``.
+
+    Returns
+    -------
+    FrameInformation
+    """
+    w = weight / observation_variance                                        # (..., d) = diag of R^-1, masked
+    slope, factor = lin.slope, lin.residual_factor                           # (..., d, n), (..., n, d)
+    n = slope.shape[-1]
+    u = torch.where(weight > 0, y - lin.intercept, 0.0)
+    wa = slope * w[..., None]                                                # W A
+    wu = w * u
+    ewa = factor @ wa                                                        # E W A (..., n, n)
+    ewu = (factor @ wu[..., None])[..., 0]                                   # E W u (..., n)
+    inner = torch.eye(n, dtype=slope.dtype) + factor @ (factor.transpose(-1, -2) * w[..., :, None])   # I + E W E^T
+    inner_factor, _ = robust_cholesky(symmetrise(inner), "linearised pass (residual covariance)")
+    solved = torch.cholesky_solve(torch.cat([ewa, ewu[..., None]], dim=-1), inner_factor)   # G^-1 [EWA, EWu]
+    precision = slope.transpose(-1, -2) @ wa - ewa.transpose(-1, -2) @ solved[..., :n]
+    shift = (slope.transpose(-1, -2) @ wu[..., None])[..., 0] - (ewa.transpose(-1, -2) @ solved[..., n:])[..., 0]
+    quadratic = (u * wu).sum(-1) - (ewu * solved[..., n:][..., 0]).sum(-1)
+    log_det = (weight * observation_variance.log()).sum(-1) \
+        + 2.0 * torch.log(torch.diagonal(inner_factor, dim1=-2, dim2=-1)).sum(-1)
+    return FrameInformation(symmetrise(precision), shift, quadratic, log_det, weight.sum(-1))
+
+
 def linearised_filter(linearise, observations: torch.Tensor, observed: torch.Tensor,
                       parameters: NoiseParameters, chunk: int = LINEARISATION_CHUNK) -> FilterResult:
     """The Kalman filter of the random walk with a per-frame linearised measurement.
+
+    What each frame's observations contribute (:func:`frame_information`) is computed for a
+    chunk of frames at once; the sequential part only handles n x n matrices. With
+    ``L L^T = P^- = P + Q`` and ``M = I + L^T J L``::
+
+        P_t = L M^-1 L^T,   m_t = m^- + L M^-1 L^T (j - J m^-),
+        log p(y_t | ...) = -1/2 (k log 2 pi + log det N + log det M + r^T N^-1 r - g^T L M^-1 L^T g)
+
+    with ``g = j - J m^-`` and ``r^T N^-1 r = u^T N^-1 u - 2 m^-T j + m^-T J m^-``.
 
     Parameters
     ----------
@@ -128,7 +204,7 @@ def linearised_filter(linearise, observations: torch.Tensor, observed: torch.Ten
     observations, observed
         (K, T, d) ``y_t`` and bool: which entries are observed (others are ignored).
     parameters
-        ``mu0, V0, Q, R``, with ``mu0`` and ``V0`` per chain (K, n) and (K, n, n).
+        ``mu0, V0, Q, R``, with ``mu0`` and ``V0`` per chain (K, n) and (K, n, n) or shared.
     chunk
         Frames linearised at once.
 
@@ -144,41 +220,45 @@ def linearised_filter(linearise, observations: torch.Tensor, observed: torch.Ten
     mu0, v0 = parameters.initial_mean, parameters.initial_covariance
     if not parameters.batched:
         mu0, v0 = mu0.expand(K, -1), v0.expand(K, -1, -1)
-    inv_sqrt_r = parameters.observation_variance.rsqrt()
-    log_r = parameters.observation_variance.log()
     q = parameters.transition_covariance
+    eye = torch.eye(n, dtype=torch.float64)
     means = torch.empty(K, T + 1, n, dtype=torch.float64)
     covariances = torch.empty(K, T + 1, n, n, dtype=torch.float64)
     log_likelihood = torch.zeros(K, T, dtype=torch.float64)
     m, p = mu0.clone(), symmetrise(v0)
     means[:, 0], covariances[:, 0] = m, p
-    zeros = torch.zeros(K, n, n, dtype=torch.float64)
     max_jitter, dropped_entries = 0.0, 0
     for a in range(0, T, chunk):
         b = min(T, a + chunk)
         lin = linearise(a, b)
+        observed_chunk = mask_all[:, a:b].to(torch.float64)
+        weight = observed_chunk * lin.finite
+        dropped_entries += int((observed_chunk - weight).sum())
+        info = frame_information(lin, torch.where(weight > 0, y_all[:, a:b], 0.0), weight,
+                                 parameters.observation_variance)
+        used = (weight.sum(-1) > 0).any(0).tolist()                           # per frame of the chunk
         for t in range(a, b):
-            predicted = p + q
-            factor, jitter = robust_cholesky(predicted, f"linearised filter step {t + 1}")
+            i = t - a
+            factor, jitter = robust_cholesky(symmetrise(p + q), f"linearised filter step {t + 1}")
             max_jitter = max(max_jitter, jitter)
-            step_weight = mask_all[:, t].to(torch.float64)
-            finite = lin.finite[:, t - a]
-            dropped_entries += int((step_weight * ~finite).sum())
-            step_weight = step_weight * finite
-            if not bool(step_weight.any()):          # nothing observed: a pure prediction
-                m, p = m, symmetrise(factor @ factor.transpose(-1, -2))
+            if not used[i]:                            # nothing observed: a pure prediction
+                m, p = m, factor @ factor.transpose(-1, -2)
                 means[:, t + 1], covariances[:, t + 1] = m, p
                 continue
-            slope = lin.slope[:, t - a]
-            y_hat = (slope @ m[..., None])[..., 0] + lin.intercept[:, t - a]
-            y_hat = torch.where(step_weight > 0, y_hat, 0.0)
-            # S = (A L)(A L)^T + E^T E + R: the columns [A L, E^T] with X = [L, 0] (X X^T = P)
-            columns = torch.cat([slope @ factor, lin.residual_factor[:, t - a].transpose(-1, -2)], dim=-1)
-            x_dev = torch.cat([factor, zeros], dim=-1)
-            y_t = torch.where(step_weight > 0, y_all[:, t], 0.0)
-            m, p, log_likelihood[:, t], jitter = information_update(
-                m, x_dev, columns, y_t - y_hat, step_weight, inv_sqrt_r, log_r, f"linearised filter step {t + 1}")
+            precision, shift = info.precision[:, i], info.shift[:, i]
+            inner = eye + factor.transpose(-1, -2) @ precision @ factor            # M (K, n, n)
+            inner_factor, jitter = robust_cholesky(symmetrise(inner), f"linearised filter step {t + 1} (update)")
             max_jitter = max(max_jitter, jitter)
+            half = torch.linalg.solve_triangular(inner_factor, factor.transpose(-1, -2), upper=False)  # C^-1 L^T
+            g = shift - (precision @ m[..., None])[..., 0]
+            hg = (half @ g[..., None])[..., 0]
+            mq = (m * (precision @ m[..., None])[..., 0]).sum(-1)
+            residual_quadratic = info.quadratic[:, i] - 2.0 * (m * shift).sum(-1) + mq
+            log_likelihood[:, t] = -0.5 * (info.count[:, i] * _LOG_2PI + info.log_det[:, i]
+                                           + 2.0 * torch.log(torch.diagonal(inner_factor, dim1=-2, dim2=-1)).sum(-1)
+                                           + residual_quadratic - (hg * hg).sum(-1))
+            m = m + (half.transpose(-1, -2) @ hg[..., None])[..., 0]
+            p = half.transpose(-1, -2) @ half
             means[:, t + 1], covariances[:, t + 1] = m, p
     if dropped_entries:
         log.warning("linearised filter: %d observed entries were dropped because a cubature point projected "
@@ -227,7 +307,7 @@ def posterior_linearised_smooth(measure: MeasurementFunction, observations: torc
                          f"entries; the observations need {(y.shape[0], y.shape[1] + 1)}")
 
     def linearise(a: int, b: int) -> Linearisation:
-        factor, jitter = robust_cholesky(symmetrise(spread[:, a + 1:b + 1]), "smoothed posterior (linearisation)")
+        factor, _ = robust_cholesky(symmetrise(spread[:, a + 1:b + 1]), "smoothed posterior (linearisation)")
         return statistical_linearisation(measure, centre[:, a + 1:b + 1], factor)
 
     try:

@@ -316,6 +316,7 @@ def _filter_steps(measure: MeasurementFunction, y_all: torch.Tensor, mask_all: t
     inv_sqrt_r = parameters.observation_variance.rsqrt()
     log_r = parameters.observation_variance.log()
     q = parameters.transition_covariance
+    eye2n = torch.eye(2 * n, dtype=torch.float64)
     deviation_scale = 1.0 / math.sqrt(2.0)     # X = [L, -L] / sqrt(2): X X^T = L L^T
     point_scale = 1.0 / math.sqrt(2 * n)
     means = torch.empty(K, T + 1, n, dtype=torch.float64)
@@ -344,58 +345,23 @@ def _filter_steps(measure: MeasurementFunction, y_all: torch.Tensor, mask_all: t
             step_weight = step_weight * finite
             predicted_y = torch.where(finite[:, None, :], predicted_y, 0.0)
             y_hat = predicted_y.mean(1)
-        y_dev = (predicted_y - y_hat[:, None, :]).transpose(1, 2) * point_scale   # (K, d, 2n)
-        x_dev = torch.cat([factor, -factor], dim=2) * deviation_scale   # (K, n, 2n)
-        m, p, log_likelihood[:, t], jitter = information_update(
-            m, x_dev, y_dev, y_all[:, t] - y_hat, step_weight, inv_sqrt_r, log_r, f"filter step {t + 1}")
+        scale = step_weight * inv_sqrt_r                                 # (K, d), 0 where unobserved
+        ys = (predicted_y - y_hat[:, None, :]).transpose(1, 2) * (scale * point_scale)[..., None]   # (K, d, 2n)
+        rs = (y_all[:, t] - y_hat) * scale                               # (K, d)
+        info = eye2n + ys.transpose(1, 2) @ ys                           # (K, 2n, 2n)
+        info_factor, jitter = robust_cholesky(info, f"filter step {t + 1} (innovation)")
         max_jitter = max(max_jitter, jitter)
+        b = (ys.transpose(1, 2) @ rs[..., None])                         # (K, 2n, 1)
+        u = torch.cholesky_solve(b, info_factor)                         # (K, 2n, 1)
+        x_dev = torch.cat([factor, -factor], dim=2) * deviation_scale   # (K, n, 2n)
+        m = m + (x_dev @ u)[..., 0]
+        w = torch.linalg.solve_triangular(info_factor, x_dev.transpose(1, 2), upper=False)   # (K, 2n, n)
+        p = w.transpose(1, 2) @ w
         means[:, t + 1], covariances[:, t + 1] = m, p
+        log_det = 2.0 * torch.log(torch.diagonal(info_factor, dim1=-2, dim2=-1)).sum(-1) + step_weight @ log_r
+        quadratic = (rs * rs).sum(-1) - (b * u)[..., 0].sum(-1)
+        log_likelihood[:, t] = -0.5 * (step_weight.sum(-1) * _LOG_2PI + log_det + quadratic)
     return means, covariances, log_likelihood, max_jitter, dropped_entries
-
-
-def information_update(predicted_mean: torch.Tensor, x_dev: torch.Tensor, y_dev: torch.Tensor,
-                       residual: torch.Tensor, step_weight: torch.Tensor, inv_sqrt_r: torch.Tensor,
-                       log_r: torch.Tensor, what: str) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, float]:
-    """One measurement update in information form (the module docstring's equations).
-
-    Parameters
-    ----------
-    predicted_mean
-        (K, n) ``m^-``.
-    x_dev, y_dev
-        (K, n, c) and (K, d, c) with ``X X^T = P^-``, ``X Y^T`` the state-observation
-        cross-covariance and ``Y Y^T + R`` the innovation covariance (c columns, e.g. the
-        2n weighted sigma-point deviations).
-    residual
-        (K, d) ``y - y_hat`` (any finite value where ``step_weight`` is 0).
-    step_weight
-        (K, d) 1 where the entry is used, 0 where it is dropped.
-    inv_sqrt_r, log_r
-        (d,) ``R^-1/2`` and ``log R``.
-    what
-        Names the step in jitter messages.
-
-    Returns
-    -------
-    mean, covariance, log_likelihood, jitter
-        (K, n), (K, n, n), (K,) ``log N(y; y_hat, S)`` over the used entries, and the
-        relative Cholesky jitter needed (0.0 if none).
-    """
-    scale = step_weight * inv_sqrt_r                                     # (K, d), 0 where unobserved
-    ys = y_dev * scale[..., None]                                        # (K, d, c)
-    rs = residual * scale                                                # (K, d)
-    eye = torch.eye(ys.shape[-1], dtype=ys.dtype)
-    info = eye + ys.transpose(1, 2) @ ys                                 # (K, c, c)
-    info_factor, jitter = robust_cholesky(info, f"{what} (innovation)")
-    b = ys.transpose(1, 2) @ rs[..., None]                               # (K, c, 1)
-    u = torch.cholesky_solve(b, info_factor)                             # (K, c, 1)
-    mean = predicted_mean + (x_dev @ u)[..., 0]
-    w = torch.linalg.solve_triangular(info_factor, x_dev.transpose(1, 2), upper=False)   # (K, c, n)
-    covariance = w.transpose(1, 2) @ w
-    log_det = 2.0 * torch.log(torch.diagonal(info_factor, dim1=-2, dim2=-1)).sum(-1) + step_weight @ log_r
-    quadratic = (rs * rs).sum(-1) - (b * u)[..., 0].sum(-1)
-    log_likelihood = -0.5 * (step_weight.sum(-1) * _LOG_2PI + log_det + quadratic)
-    return mean, covariance, log_likelihood, jitter
 
 
 # ----------------------------------------------------------------------------------------- smoother

@@ -224,3 +224,25 @@ def test_hello_version_mismatch_names_port_and_versions() -> None:
     msg = str(info.value)
     assert "/dev/fake0" in msg
     assert f"version {tp.PROTOCOL_VERSION + 1}" in msg and f"version {tp.PROTOCOL_VERSION}" in msg
+
+
+class _VanishingSerial(_FakeSerial):
+    """Delivers one packet, then fails as a pty whose other end is gone (EIO on ioctl)."""
+
+    def __init__(self, reply: bytes) -> None:
+        super().__init__(reply)
+        self._buf = reply
+
+    @property
+    def in_waiting(self) -> int:
+        if not self._buf:
+            raise OSError(5, "Input/output error")
+        return len(self._buf)
+
+
+def test_a_board_that_vanishes_after_a_packet_is_a_hardware_error() -> None:
+    """The input-queue query after a packet fails: a HardwareError naming the port, never a bare OSError."""
+    packet = tp.encode(tp.HelloReply(0, 0, protocol_version=tp.PROTOCOL_VERSION, firmware_version=3, board=41))
+    link = tl.TeensyLink(_VanishingSerial(packet), "/dev/fake0")
+    with pytest.raises(HardwareError, match="/dev/fake0: read failed"):
+        link.read_packets(0.5)
