@@ -91,7 +91,8 @@ class EMResult:
         The smoothing pass with ``parameters`` (the output to use).
     log_likelihood
         (iterations + 1,) the marginal log-likelihood of the parameters of each E-step: entry
-        k is that of the parameters after k M-steps (the last is the final pass).
+        k is that of the parameters after k M-steps (the last is the unscented final pass;
+        :mod:`recon.posterior_linearisation` may smooth once more after it).
     parameter_change
         (iterations,) the mean relative parameter change of each M-step.
     iterations

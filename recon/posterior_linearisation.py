@@ -17,8 +17,11 @@ linear regression (SLR) over the cubature points of the SMOOTHED posterior
 with ``A_t``, ``b_t`` and ``Omega_t`` the regression's slope, intercept and residual
 covariance. A linear Kalman filter with ``R + Omega_t`` and the exact RTS smoother follow.
 This is one step of the iterated posterior-linearisation smoother (García-Fernández,
-Svensson, Morelande and Särkkä, "Posterior linearization filter", IEEE TSP 2015 and the
-smoother of 2017). With a linear ``h`` it is the Kalman filter and RTS smoother exactly.
+Svensson and Särkkä, "Iterated posterior linearization smoother", IEEE Transactions on
+Automatic Control, 2017; the filter: García-Fernández, Svensson, Morelande and Särkkä,
+"Posterior linearization filter: principles and implementation using sigma points", IEEE
+Transactions on Signal Processing, 2015). With a linear ``h`` it is the Kalman filter and
+RTS smoother exactly.
 
 For the cubature points ``m +- sqrt(n) L e_i`` the regression has a closed form. With
 ``D_i = h(m + sqrt(n) L e_i) - h(m - sqrt(n) L e_i)`` and ``S_i = (h(+) + h(-)) / 2 - mean``:
@@ -34,6 +37,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -54,7 +58,8 @@ log = logging.getLogger(__name__)
 
 _LOG_2PI = math.log(2.0 * math.pi)
 
-#: frames whose linearisation is computed at once (bounds memory: ~ chunk * n * d * 3 floats)
+#: frame-chain pairs whose linearisation is computed at once; memory ~ chunk * d * (2n + 5n) floats
+#: (the values at the 2n points, then slope, residual factor and their weighted copies)
 LINEARISATION_CHUNK = 100
 
 
@@ -183,8 +188,9 @@ def frame_information(lin: Linearisation, y: torch.Tensor, weight: torch.Tensor,
     return FrameInformation(symmetrise(precision), shift, quadratic, log_det, weight.sum(-1))
 
 
-def linearised_filter(linearise, observations: torch.Tensor, observed: torch.Tensor,
-                      parameters: NoiseParameters, chunk: int = LINEARISATION_CHUNK) -> FilterResult:
+def linearised_filter(linearise: Callable[[int, int], Linearisation], observations: torch.Tensor,
+                      observed: torch.Tensor, parameters: NoiseParameters,
+                      chunk: int = LINEARISATION_CHUNK) -> FilterResult:
     """The Kalman filter of the random walk with a per-frame linearised measurement.
 
     What each frame's observations contribute (:func:`frame_information`) is computed for a
@@ -202,16 +208,24 @@ def linearised_filter(linearise, observations: torch.Tensor, observed: torch.Ten
         ``linearise(a, b)``: the :class:`Linearisation` of frames ``a .. b-1``, with a
         leading (K, b - a) shape; called chunk by chunk, in order.
     observations, observed
-        (K, T, d) ``y_t`` and bool: which entries are observed (others are ignored).
+        (K, T, d) ``y_t`` and bool: which entries are observed (others are ignored); the
+        chain axis K is required (K = 1 for one chain).
     parameters
         ``mu0, V0, Q, R``, with ``mu0`` and ``V0`` per chain (K, n) and (K, n, n) or shared.
     chunk
-        Frames linearised at once.
+        Frame-chain pairs linearised at once: ``chunk // K`` frames of all K chains.
 
     Returns
     -------
     FilterResult
         Index 0 is the prior state; the log-likelihood is the linearised model's.
+
+    Raises
+    ------
+    ValueError
+        If the shapes of the observations, the mask and the parameters disagree.
+    NumericalError
+        If a covariance stays indefinite even with the largest jitter.
     """
     y_all = torch.as_tensor(observations, dtype=torch.float64)
     mask_all = torch.as_tensor(observed, dtype=torch.bool)
@@ -220,6 +234,10 @@ def linearised_filter(linearise, observations: torch.Tensor, observed: torch.Ten
     mu0, v0 = parameters.initial_mean, parameters.initial_covariance
     if not parameters.batched:
         mu0, v0 = mu0.expand(K, -1), v0.expand(K, -1, -1)
+    if mask_all.shape != (K, T, d) or parameters.n_observations != d or mu0.shape[0] != K:
+        raise ValueError(f"observations {tuple(y_all.shape)}, mask {tuple(mask_all.shape)}, mu0 "
+                         f"{tuple(parameters.initial_mean.shape)} and R ({parameters.n_observations},) disagree")
+    frames_per_chunk = max(1, chunk // K)
     q = parameters.transition_covariance
     eye = torch.eye(n, dtype=torch.float64)
     means = torch.empty(K, T + 1, n, dtype=torch.float64)
@@ -228,8 +246,8 @@ def linearised_filter(linearise, observations: torch.Tensor, observed: torch.Ten
     m, p = mu0.clone(), symmetrise(v0)
     means[:, 0], covariances[:, 0] = m, p
     max_jitter, dropped_entries = 0.0, 0
-    for a in range(0, T, chunk):
-        b = min(T, a + chunk)
+    for a in range(0, T, frames_per_chunk):
+        b = min(T, a + frames_per_chunk)
         lin = linearise(a, b)
         observed_chunk = mask_all[:, a:b].to(torch.float64)
         weight = observed_chunk * lin.finite
@@ -253,6 +271,8 @@ def linearised_filter(linearise, observations: torch.Tensor, observed: torch.Ten
             g = shift - (precision @ m[..., None])[..., 0]
             hg = (half @ g[..., None])[..., 0]
             mq = (m * (precision @ m[..., None])[..., 0]).sum(-1)
+            # r^T N^-1 r by expansion (a difference of terms; fine in float64 for normalised pixels
+            # and latent states of order 1; the covariances do not depend on it)
             residual_quadratic = info.quadratic[:, i] - 2.0 * (m * shift).sum(-1) + mq
             log_likelihood[:, t] = -0.5 * (info.count[:, i] * _LOG_2PI + info.log_det[:, i]
                                            + 2.0 * torch.log(torch.diagonal(inner_factor, dim1=-2, dim2=-1)).sum(-1)
@@ -283,7 +303,7 @@ def posterior_linearised_smooth(measure: MeasurementFunction, observations: torc
         A smoothed posterior of the same frames (index 0 the prior state), e.g. the
         unscented E-step's with the same parameters.
     chunk
-        Frames linearised at once (memory).
+        Frame-chain pairs linearised at once (memory).
 
     Returns
     -------

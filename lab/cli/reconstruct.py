@@ -99,9 +99,12 @@ def reconstruct(
                 where["segment"] = (done, total)
                 bar.update(task, description=f"segment {min(done + 1, total)} of {total}", completed=done,
                            total=total)
-            else:
+            elif stage.endswith("EM"):
                 s, n = where["segment"]
                 bar.update(task, description=f"segment {s + 1} of {n}: {stage} iteration {done} (cap {total})")
+            else:
+                s, n = where["segment"]
+                bar.update(task, description=f"segment {s + 1} of {n}: {stage}")
 
         try:
             outcome = reconstruct_session(session, detections_run=detections, skeleton_run=skeleton,

@@ -45,8 +45,10 @@ log = logging.getLogger(__name__)
 
 #: ``method`` attribute of the run, per variant.
 METHODS: dict[str, str] = {
-    "acm": "ACM: joint angle limits and temporal model (unscented RTS smoother, noise learned by EM)",
-    "temporal": "temporal model without joint angle limits (unscented RTS smoother, noise learned by EM)",
+    "acm": "ACM: joint angle limits and temporal model (unscented RTS smoother, noise learned by EM; "
+           "the final pass is in final_pass)",
+    "temporal": "temporal model without joint angle limits (unscented RTS smoother, noise learned by EM; "
+                "the final pass is in final_pass)",
     "joint-angle": "joint angle model (per-frame fit)",
     "naive": "naive skeleton model (per-frame fit without joint angle limits)",
     "surface": "surface model (every marker triangulated from its confident detections, linear DLT)",
@@ -285,8 +287,8 @@ def reconstruct_session(session_path: str | os.PathLike[str], *, detections_run:
     options
         :class:`recon.reconstruct.ReconstructionOptions` (variant, confidence, EM, segments).
     progress
-        Called as ``progress(stage, done, total)`` (stages ``"segment"`` and ``"EM"``; with an
-        ensemble also ``"skeleton s of S: EM"``).
+        Called as ``progress(stage, done, total)`` (stages ``"segment"``, ``"EM"`` and
+        ``"final pass"``; with an ensemble also ``"skeleton s of S: EM"`` and so on).
     skeleton_ensemble
         When the skeleton run holds a bootstrap ensemble (``lab learn-skeleton --ensemble``)
         and the variant is temporal, reconstruct with every member too and pool them

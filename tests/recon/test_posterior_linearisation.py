@@ -82,6 +82,10 @@ def test_non_finite_values_are_flagged_and_never_propagate():
     lin = statistical_linearisation(h, torch.zeros(3, dtype=torch.float64), torch.eye(3, dtype=torch.float64))
     assert lin.finite.tolist() == [True, False, True]
     assert torch.isfinite(lin.slope).all() and torch.isfinite(lin.intercept).all()
+    # the finite entries are regressed as if the other were not there (here: the identity)
+    np.testing.assert_allclose(lin.slope.numpy()[[0, 2]], np.eye(3)[[0, 2]], atol=1e-12)
+    np.testing.assert_allclose(lin.intercept.numpy()[[0, 2]], 0.0, atol=1e-12)
+    np.testing.assert_allclose(lin.residual_factor.numpy()[:, [0, 2]], 0.0, atol=1e-12)
 
 
 def test_linearised_filter_equals_a_kalman_filter_with_the_residual_covariance():
@@ -170,3 +174,59 @@ def test_shape_mismatch_is_an_error():
     first = smooth(measure, torch.tensor(y), torch.tensor(observed), parameters)
     with pytest.raises(ValueError, match="linearise about"):
         posterior_linearised_smooth(measure, torch.tensor(y[:-1]), torch.tensor(observed[:-1]), parameters, first)
+
+
+def test_entries_not_finite_at_a_point_are_dropped_like_unobserved_ones():
+    """A Linearisation entry flagged not finite (with garbage in its slope) must act exactly as an
+    unobserved entry; the dropped count is reported."""
+    from recon.posterior_linearisation import Linearisation
+
+    rng = np.random.default_rng(11)
+    n, d, T = 3, 6, 12
+    mu0, V0, Q = rng.normal(size=n), _random_spd(rng, n, 0.4), _random_spd(rng, n, 0.05)
+    R = rng.uniform(0.05, 0.2, size=d)
+    A, b = rng.normal(size=(T, d, n)), rng.normal(size=(T, d))
+    E = 0.2 * rng.normal(size=(T, n, d))
+    y = rng.normal(size=(T, d))
+    observed = np.ones((T, d), dtype=bool)
+    finite = rng.random((T, d)) > 0.25
+    garbage = A.copy()
+    garbage[~finite] = 1e6
+
+    def lin(slopes, flags):
+        return lambda a, c: Linearisation(torch.tensor(slopes[None, a:c]), torch.tensor(b[None, a:c]),
+                                          torch.tensor(E[None, a:c]), torch.tensor(flags[None, a:c]))
+    parameters = _parameters(mu0[None], V0[None], Q, R)
+    flagged = linearised_filter(lin(garbage, finite), torch.tensor(y[None]), torch.tensor(observed[None]),
+                                parameters, chunk=5)
+    masked = linearised_filter(lin(A, np.ones((T, d), dtype=bool)), torch.tensor(y[None]),
+                               torch.tensor(finite[None]), parameters, chunk=5)
+    np.testing.assert_allclose(flagged.mean.numpy(), masked.mean.numpy(), atol=1e-12)
+    np.testing.assert_allclose(flagged.covariance.numpy(), masked.covariance.numpy(), atol=1e-12)
+    assert flagged.total_log_likelihood == pytest.approx(masked.total_log_likelihood, abs=1e-9)
+    assert flagged.dropped_entries == int((~finite).sum()) and masked.dropped_entries == 0
+
+
+def test_chains_with_padding_each_equal_their_own_kalman_smoother():
+    """Two chains in one batch (own priors, shared Q and R), the second padded at the end and
+    observed alone in some frames, through the whole pass with a linear h."""
+    H, c, mu0, V0, Q, R, y, observed = _linear_problem(seed=12, T=24)
+    measure = _linear_measure(H, c)
+    b_y, b_o = y[:15].copy(), observed[:15].copy()
+    a_y, a_o = y.copy(), observed.copy()
+    a_o[[2, 9]] = False                                   # frames where only chain b sees anything
+    a_y[~a_o] = np.nan
+    mu_b = mu0 - 0.4
+    pad_y = np.full((2, 24, y.shape[1]), np.nan)
+    pad_o = np.zeros((2, 24, y.shape[1]), dtype=bool)
+    pad_y[0], pad_o[0] = a_y, a_o
+    pad_y[1, :15], pad_o[1, :15] = b_y, b_o
+    batched = NoiseParameters.create(torch.tensor(np.stack([mu0, mu_b])), torch.tensor(np.stack([V0, V0])),
+                                     torch.tensor(Q), torch.tensor(R))
+    about = smooth(measure, torch.tensor(pad_y), torch.tensor(pad_o), batched)
+    result = posterior_linearised_smooth(measure, torch.tensor(pad_y), torch.tensor(pad_o), batched, about, chunk=9)
+    for k, (yy, oo, mu) in enumerate(((a_y, a_o, mu0), (b_y, b_o, mu_b))):
+        *_, ms, Ps, _, _ = _kalman_reference(H, c, mu, V0, Q, R, yy, oo)
+        steps = len(yy) + 1
+        np.testing.assert_allclose(result.mean[k, :steps].numpy(), ms, atol=1e-9)
+        np.testing.assert_allclose(result.covariance[k, :steps].numpy(), Ps, atol=1e-9)
