@@ -109,8 +109,11 @@ def statistical_linearisation(measure: MeasurementFunction, mean: torch.Tensor, 
     batch = mean.shape[:-1]
     points = cubature_points(mean, factor)                                   # (..., 2n, n)
     values = measure(points.reshape(-1, n)).reshape(*batch, 2 * n, -1)     # (..., 2n, d)
-    finite = torch.isfinite(values.sum(-2))                                  # (..., d): a sum is finite iff
-    if not bool(finite.all()):                                               # every term is (no overflow here)
+    # (..., d): the sum over the points is finite iff every value is (one too large to sum
+    # also counts as not finite, so its entry is dropped: the safe side); cheaper than isfinite
+    # of every value
+    finite = torch.isfinite(values.sum(-2))
+    if not bool(finite.all()):
         values = torch.where(finite.unsqueeze(-2), values, 0.0)
     plus, minus = values[..., :n, :], values[..., n:, :]                     # (..., n, d) each
     centre = values.mean(-2)                                                 # (..., d)
