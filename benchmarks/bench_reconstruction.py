@@ -363,6 +363,7 @@ def load_real(session: Path, run: str, start: int, stop: int, step: int, skeleto
 
 def _real_one(session: Path, run: str, start: int, stop: int, step: int, variant: str, leave_out: int | None,
               em=None, skeleton_run: str = "learned", final_pass: str = "linearised") -> dict:
+    from recon.em import EMOptions
     from recon.reconstruct import ReconstructionOptions, reconstruct
 
     skeleton, cameras, lengths, offsets, frames, uv, conf = load_real(session, run, start, stop, step, skeleton_run)
@@ -370,9 +371,7 @@ def _real_one(session: Path, run: str, start: int, stop: int, step: int, variant
     if leave_out is not None:
         used_conf[:, leave_out] = 0.0
     started = time.perf_counter()
-    options = ReconstructionOptions(variant=variant, final_pass=final_pass)
-    if em is not None:
-        options = ReconstructionOptions(variant=variant, em=em, final_pass=final_pass)
+    options = ReconstructionOptions(variant=variant, final_pass=final_pass, em=EMOptions() if em is None else em)
     result = reconstruct(skeleton, cameras, frames, uv, used_conf, lengths, offsets, options=options)
     wall = time.perf_counter() - started
     confident = np.isfinite(uv[..., 0]) & (conf > 0.9)

@@ -48,6 +48,7 @@ from recon.unscented import (
     MeasurementFunction,
     NoiseParameters,
     SmootherResult,
+    chain_priors,
     cubature_points,
     robust_cholesky,
     rts_smoother,
@@ -232,14 +233,9 @@ def linearised_filter(linearise: Callable[[int, int], Linearisation], observatio
     """
     y_all = torch.as_tensor(observations, dtype=torch.float64)
     mask_all = torch.as_tensor(observed, dtype=torch.bool)
-    K, T, d = y_all.shape
+    K, T, _ = y_all.shape
     n = parameters.n_state
-    mu0, v0 = parameters.initial_mean, parameters.initial_covariance
-    if not parameters.batched:
-        mu0, v0 = mu0.expand(K, -1), v0.expand(K, -1, -1)
-    if mask_all.shape != (K, T, d) or parameters.n_observations != d or mu0.shape[0] != K:
-        raise ValueError(f"observations {tuple(y_all.shape)}, mask {tuple(mask_all.shape)}, mu0 "
-                         f"{tuple(parameters.initial_mean.shape)} and R ({parameters.n_observations},) disagree")
+    mu0, v0 = chain_priors(parameters, y_all, mask_all)
     frames_per_chunk = max(1, chunk // K)
     q = parameters.transition_covariance
     eye = torch.eye(n, dtype=torch.float64)

@@ -247,6 +247,25 @@ def cubature_points(mean: torch.Tensor, factor: torch.Tensor) -> torch.Tensor:
     return torch.cat([mean.unsqueeze(-2) + spread, mean.unsqueeze(-2) - spread], dim=-2)
 
 
+def chain_priors(parameters: NoiseParameters, observations: torch.Tensor, observed: torch.Tensor
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``mu0`` (K, n) and ``V0`` (K, n, n) for each of the K chains of (K, T, d) ``observations``.
+
+    Raises
+    ------
+    ValueError
+        If the observations, the mask and the parameters disagree in shape.
+    """
+    K, T, d = observations.shape
+    mu0, v0 = parameters.initial_mean, parameters.initial_covariance
+    if not parameters.batched:
+        mu0, v0 = mu0.expand(K, -1), v0.expand(K, -1, -1)
+    if observed.shape != (K, T, d) or parameters.n_observations != d or mu0.shape[0] != K:
+        raise ValueError(f"observations {tuple(observations.shape)}, mask {tuple(observed.shape)}, mu0 "
+                         f"{tuple(parameters.initial_mean.shape)} and R ({parameters.n_observations},) disagree")
+    return mu0, v0
+
+
 # ----------------------------------------------------------------------------------------- filter
 def unscented_filter(measure: MeasurementFunction, observations: torch.Tensor, observed: torch.Tensor,
                      parameters: NoiseParameters) -> FilterResult:
@@ -274,13 +293,7 @@ def unscented_filter(measure: MeasurementFunction, observations: torch.Tensor, o
     single = y_all.ndim == 2
     if single:
         y_all, mask_all = y_all[None], mask_all[None]
-    K, T, d = y_all.shape
-    mu0, v0 = parameters.initial_mean, parameters.initial_covariance
-    if not parameters.batched:
-        mu0, v0 = mu0.expand(K, -1), v0.expand(K, -1, -1)
-    if mask_all.shape != (K, T, d) or parameters.n_observations != d or mu0.shape[0] != K:
-        raise ValueError(f"observations {tuple(y_all.shape)}, mask {tuple(mask_all.shape)}, mu0 "
-                         f"{tuple(parameters.initial_mean.shape)} and R ({parameters.n_observations},) disagree")
+    mu0, v0 = chain_priors(parameters, y_all, mask_all)
     weight = torch.where(mask_all, 1.0, 0.0).to(torch.float64)
     y_all = torch.where(mask_all, y_all, 0.0)
     compiled = getattr(measure, "cubature_filter", None)

@@ -19,7 +19,15 @@ from recon.posterior_linearisation import (
 )
 from recon.unscented import NoiseParameters, cubature_points, smooth
 
-from .test_unscented import _kalman_reference, _linear_measure, _linear_problem, _parameters, _random_spd
+from .test_unscented import (
+    _chain_parameters,
+    _kalman_reference,
+    _linear_measure,
+    _linear_problem,
+    _padded_chains,
+    _parameters,
+    _random_spd,
+)
 
 
 def _curved_measure(H: np.ndarray, c: np.ndarray):
@@ -217,12 +225,8 @@ def test_chains_with_padding_each_equal_their_own_kalman_smoother():
     a_o[[2, 9]] = False                                   # frames where only chain b sees anything
     a_y[~a_o] = np.nan
     mu_b = mu0 - 0.4
-    pad_y = np.full((2, 24, y.shape[1]), np.nan)
-    pad_o = np.zeros((2, 24, y.shape[1]), dtype=bool)
-    pad_y[0], pad_o[0] = a_y, a_o
-    pad_y[1, :15], pad_o[1, :15] = b_y, b_o
-    batched = NoiseParameters.create(torch.tensor(np.stack([mu0, mu_b])), torch.tensor(np.stack([V0, V0])),
-                                     torch.tensor(Q), torch.tensor(R))
+    pad_y, pad_o = _padded_chains([(a_y, a_o), (b_y, b_o)], 24)
+    batched = _chain_parameters([mu0, mu_b], V0, Q, R)
     about = smooth(measure, torch.tensor(pad_y), torch.tensor(pad_o), batched)
     result = posterior_linearised_smooth(measure, torch.tensor(pad_y), torch.tensor(pad_o), batched, about, chunk=9)
     for k, (yy, oo, mu) in enumerate(((a_y, a_o, mu0), (b_y, b_o, mu_b))):

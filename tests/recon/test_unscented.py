@@ -85,6 +85,23 @@ def _linear_measure(H, c):
     return lambda z: z @ Ht.T + ct
 
 
+def _padded_chains(chains, length: int):
+    """(K, length, d) observations and mask of chains given as (y, observed) pairs, each padded
+    at the end with unobserved frames."""
+    d = chains[0][0].shape[1]
+    pad_y = np.full((len(chains), length, d), np.nan)
+    pad_o = np.zeros((len(chains), length, d), dtype=bool)
+    for k, (yy, oo) in enumerate(chains):
+        pad_y[k, :len(yy)], pad_o[k, :len(oo)] = yy, oo
+    return pad_y, pad_o
+
+
+def _chain_parameters(mus, V0, Q, R) -> NoiseParameters:
+    """Parameters with one prior mean per chain (shared V0, Q, R)."""
+    return NoiseParameters.create(torch.tensor(np.stack(mus)), torch.tensor(np.stack([V0] * len(mus))),
+                                  torch.tensor(Q), torch.tensor(R))
+
+
 def _parameters(mu0, V0, Q, R) -> NoiseParameters:
     return NoiseParameters.create(torch.tensor(mu0), torch.tensor(V0), torch.tensor(Q), torch.tensor(R))
 
@@ -258,12 +275,8 @@ def test_chains_filtered_together_equal_chains_filtered_alone_and_padding_is_har
     mu_b = mu0 + 0.3
     alone_a = smooth(measure, torch.tensor(a_y), torch.tensor(a_o), _parameters(mu0, V0, Q, R))
     alone_b = smooth(measure, torch.tensor(b_y), torch.tensor(b_o), _parameters(mu_b, V0, Q, R))
-    pad_y = np.full((2, 30, y.shape[1]), np.nan)
-    pad_o = np.zeros((2, 30, y.shape[1]), dtype=bool)
-    pad_y[0], pad_o[0] = a_y, a_o
-    pad_y[1, :18], pad_o[1, :18] = b_y, b_o
-    batched = NoiseParameters.create(torch.tensor(np.stack([mu0, mu_b])), torch.tensor(np.stack([V0, V0])),
-                                     torch.tensor(Q), torch.tensor(R))
+    pad_y, pad_o = _padded_chains([(a_y, a_o), (b_y, b_o)], 30)
+    batched = _chain_parameters([mu0, mu_b], V0, Q, R)
     together = smooth(measure, torch.tensor(pad_y), torch.tensor(pad_o), batched)
     np.testing.assert_allclose(together.mean[0].numpy(), alone_a.mean.numpy(), atol=1e-10)
     np.testing.assert_allclose(together.mean[1, :19].numpy(), alone_b.mean.numpy(), atol=1e-10)
