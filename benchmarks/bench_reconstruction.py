@@ -9,6 +9,8 @@ Run:
                                                                  (needs ../shared/data)
   .venv/bin/python benchmarks/bench_reconstruction.py sensitivity (needs ../shared/data)
   .venv/bin/python benchmarks/bench_reconstruction.py offset      (needs ../shared/data)
+  .venv/bin/python benchmarks/bench_reconstruction.py phases      [--final-passes linearised unscented]
+                                                                 (needs ../shared/data)
 
 speed: full EM + final smoothing of a simulated recording (4 cameras x 43 markers) with the
 true animal, median of several runs, each in its own process (peak RSS per run); the
@@ -35,6 +37,12 @@ learned skeletons, and after a fixed number of EM iterations.
 
 offset: for 81600-82400 at dt = 5 and 1, each final pass's mean 3D offset from the markers
 triangulated from >= 3 confident cameras, and its mean reprojection residual per camera.
+
+phases: 81600-82400 at dt = 5 from each of the five possible first frames (81600 ... 81604;
+the reference's figures are for 81600): the ACM's figures, all cameras and camera 0 left
+out, for each final pass. Every phase is an equally valid dt = 5 sequence of the same
+recording, so their spread is how much one such figure depends on which frames it happens
+to take.
 """
 
 from __future__ import annotations
@@ -468,6 +476,25 @@ def offset(args: argparse.Namespace) -> None:
                     "p95_px": round(float(np.percentile(error, 95)), 2)}), flush=True)
 
 
+def phases(args: argparse.Namespace) -> None:
+    """81600-82400 at dt = 5 from each of its five first frames (see the module docstring)."""
+    if not DATA.exists():
+        print(f"skipped: {DATA} not found")
+        return
+    run, start, stop, step = "labels_dlc_081600_082400", 81600, 82400, 5
+    with tempfile.TemporaryDirectory() as tmp:
+        session = _real_session(Path(tmp))
+        for final_pass in args.final_passes:
+            for phase in range(step):
+                rows = [_real_one(session, run, start + phase, stop, step, "acm", leave_out, final_pass=final_pass)
+                        for leave_out in (None, 0)]
+                print(json.dumps({"final_pass": final_pass, "first_frame": start + phase, "steps": rows[0]["frames"],
+                                  "all_cameras": [round(rows[0]["median_px"], 3), round(rows[0]["p95_px"], 2)],
+                                  "cam1_left_out": [round(rows[1]["median_px"], 3), round(rows[1]["p95_px"], 2)],
+                                  "em_iterations": [rows[0]["em_iterations"], rows[1]["em_iterations"]]}),
+                      flush=True)
+
+
 def sensitivity(args: argparse.Namespace) -> None:
     """How much 81600-82400 at dt = 5 moves with equally good skeletons, and with the EM iterations.
 
@@ -507,8 +534,8 @@ def sensitivity(args: argparse.Namespace) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("mode", choices=("speed", "accuracy", "real", "sensitivity", "offset", "one-speed",
-                                                       "one-accuracy"))
+    parser.add_argument("mode", choices=("speed", "accuracy", "real", "sensitivity", "offset", "phases",
+                                         "one-speed", "one-accuracy"))
     parser.add_argument("spec", nargs="?")
     parser.add_argument("--frames", type=int, default=None)
     parser.add_argument("--repeats", type=int, default=3)
@@ -539,6 +566,8 @@ def main() -> None:
         sensitivity(args)
     elif args.mode == "offset":
         offset(args)
+    elif args.mode == "phases":
+        phases(args)
     else:
         real(args)
 

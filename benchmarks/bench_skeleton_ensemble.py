@@ -13,7 +13,7 @@ errors of the pooled reconstruction against those of the run's skeleton alone, t
 same workflow as ``lab reconstruct`` (``--skeleton-ensemble`` / ``--no-skeleton-ensemble``).
 
 Run:  .venv/bin/python benchmarks/bench_skeleton_ensemble.py simulated [--seeds 3] [--members 4]
-      .venv/bin/python benchmarks/bench_skeleton_ensemble.py real [--members 4]
+      .venv/bin/python benchmarks/bench_skeleton_ensemble.py real [--members 4] [--phases]
 """
 
 from __future__ import annotations
@@ -89,13 +89,17 @@ def real(args: argparse.Namespace) -> None:
 
     cases = [("labels_dlc_081600_082400", 81600, 82400, (None, 0)),
              ("labels_dlc_114800_115700", 114800, 115700, (None,))]
+    steps: tuple[int, ...] = (5, 1)
+    if args.phases:       # 81600-82400 at dt = 5 from each of its five first frames
+        cases = [("labels_dlc_081600_082400", 81600 + phase, 82400, (None, 0)) for phase in range(5)]
+        steps = (5,)
     with tempfile.TemporaryDirectory() as tmp:
         session = bench._real_session(Path(tmp))          # also learns 'learned' (no ensemble)
         started = time.perf_counter()
         learn_session_skeleton(session, name="ensemble", ensemble_members=args.members, ensemble_seed=0)
         print(json.dumps({"members": args.members, "all_fits_s": round(time.perf_counter() - started, 1)}),
               flush=True)
-        for (run, start, stop, left_out), step in ((case, step) for case in cases for step in (5, 1)):
+        for (run, start, stop, left_out), step in ((case, step) for case in cases for step in steps):
             skeleton, cameras, _, _, frames, uv, conf = bench.load_real(session, run, start, stop, step, "ensemble")
             confident = np.isfinite(uv[..., 0]) & (conf > 0.9)
             for pooled in (False, True):
@@ -111,7 +115,8 @@ def real(args: argparse.Namespace) -> None:
                         uv_hat = read_reconstruction(s, name).uv
                     cams = [leave_out] if leave_out is not None else list(range(len(cameras)))
                     e = np.linalg.norm(uv_hat - uv, axis=-1)[:, cams][confident[:, cams]]
-                    print(json.dumps({"run": run, "step": step, "pooled": pooled, "left_out": leave_out,
+                    print(json.dumps({"run": run, "first_frame": start, "step": step, "pooled": pooled,
+                                      "left_out": leave_out,
                                       "skeletons": outcome.skeleton_members, "median_px": round(float(np.median(e)), 3),
                                       "p95_px": round(float(np.percentile(e, 95)), 2),
                                       "wall_s": round(outcome.wall_time_s, 1)}), flush=True)
@@ -140,6 +145,8 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--members", type=int, default=4)
     parser.add_argument("--frames", type=int, default=600)
+    parser.add_argument("--phases", action="store_true",
+                        help="real: only 81600-82400 at dt = 5, from each of its five first frames")
     args = parser.parse_args()
     simulated(args) if args.mode == "simulated" else real(args)
 
