@@ -44,9 +44,7 @@ import queue
 import threading
 import time
 import uuid
-import zlib
 from collections.abc import Callable, Mapping
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Self
@@ -60,7 +58,7 @@ from lab.provenance import utc_now
 from lab.session_io import set_labels
 
 __all__ = [
-    "CAMERAS_GROUP", "COMPRESSIONS", "FrameWriter", "StreamSpec", "complete_frames", "make_swmr_capable",
+    "CAMERAS_GROUP", "FrameWriter", "StreamSpec", "complete_frames", "make_swmr_capable",
     "recover_recording",
 ]
 
@@ -75,24 +73,6 @@ _META: dict[str, tuple[str, dict[str, str]]] = {
     "host_ns": ("ns", {"clock": "host_monotonic"}),
 }
 _SENTINEL = object()
-#: Frame compressions: None (raw), "lzf" (h5py's LZF filter, run by HDF5 in the writer thread)
-#: and "deflate" (HDF5's standard deflate filter, level below, compressed by a thread pool).
-COMPRESSIONS = (None, "lzf", "deflate")
-#: zlib level of "deflate": level 1 compresses the simulated rig's frames ~130x at ~2 ms per
-#: 1280 x 1024 frame per core, faster than LZF on them, and zlib releases the GIL.
-DEFLATE_LEVEL = 1
-#: HDF5 filter-mask bit of the first filter: set on a chunk stored without it.
-_SKIP_FIRST_FILTER = 0x1
-
-
-def _deflate_chunk(image: np.ndarray) -> tuple[bytes, int]:
-    """One frame as an HDF5 deflate chunk: (bytes, filter mask). A frame that does not
-    shrink is stored raw with the filter skipped, as HDF5's own optional deflate filter does."""
-    raw = np.ascontiguousarray(image)
-    packed = zlib.compress(raw, DEFLATE_LEVEL)
-    if len(packed) >= raw.nbytes:
-        return raw.tobytes(), _SKIP_FIRST_FILTER
-    return packed, 0
 
 
 def _superblock_version(path: Path) -> int:
@@ -301,14 +281,9 @@ class FrameWriter:
         Called after every flush with the frames written per camera (in the writer's
         thread), e.g. to update a status display.
     compression
-        ``None`` (raw pixels, ``chunk_frames`` frames per chunk), ``"lzf"`` (h5py's lossless
-        LZF filter, one frame per chunk; HDF5 runs it in the writer thread, one frame at a
-        time) or ``"deflate"`` (HDF5's standard lossless deflate filter at zlib level
-        :data:`DEFLATE_LEVEL`, one frame per chunk; the frames are compressed by
-        ``compress_threads`` threads and handed to HDF5 as finished chunks, so compression
-        uses several cores; any HDF5 reader decodes it, LZF needs h5py's filter).
-    compress_threads
-        Threads compressing frames for ``"deflate"``; default: the CPU count, at most 4.
+        ``None`` (raw pixels, ``chunk_frames`` frames per chunk) or ``"lzf"`` (HDF5's
+        built-in lossless LZF filter, one frame per chunk; fast, and far smaller for
+        mostly uniform images).
     streams
         Other growable datasets recorded alongside the frames (trigger and IMU packets):
         absolute path -> :class:`StreamSpec`. They are created before SWMR writing starts
@@ -331,15 +306,11 @@ class FrameWriter:
                  camera_attrs: Mapping[str, Mapping[str, Any]] | None = None,
                  on_flush: Callable[[dict[str, int]], None] | None = None,
                  compression: str | None = None,
-                 streams: Mapping[str, StreamSpec] | None = None,
-                 compress_threads: int | None = None) -> None:
+                 streams: Mapping[str, StreamSpec] | None = None) -> None:
         self.path = Path(path)
-        if compression not in COMPRESSIONS:
-            raise InputDataError(f"frame compression must be one of {COMPRESSIONS}, got {compression!r}")
+        if compression not in (None, "lzf"):
+            raise InputDataError(f"frame compression must be None or 'lzf', got {compression!r}")
         self.compression = compression
-        threads = compress_threads if compress_threads is not None else min(4, os.cpu_count() or 1)
-        if threads < 1:
-            raise ValueError(f"compress_threads must be >= 1, got {threads}")
         if not cameras:
             raise InputDataError("FrameWriter needs at least one camera")
         shapes: dict[str, tuple[int, int]] = {}
@@ -381,8 +352,6 @@ class FrameWriter:
             raise
         self._last_flush = time.monotonic()
         self._flush_cost = 0.0  # duration of the last flush, s: the next one starts that much earlier
-        self._compressor = (ThreadPoolExecutor(max_workers=threads, thread_name_prefix="frame-deflate")
-                            if compression == "deflate" else None)
         self._queue: queue.Queue[Any] | None = None
         self._thread: threading.Thread | None = None
         if threaded:
@@ -406,14 +375,10 @@ class FrameWriter:
             group = self._file.create_group(where)
             group.attrs.update({"height": height, "width": width, "pixel_format": "Mono8"})
             group.attrs.update(dict(camera_attrs.get(name, {})))
-            filters: dict[str, Any] = {}
-            if self.compression == "lzf":
-                filters = {"compression": "lzf"}
-            elif self.compression == "deflate":
-                filters = {"compression": "gzip", "compression_opts": DEFLATE_LEVEL}
             frames = group.create_dataset("frames", shape=(0, height, width),
                                           maxshape=(None, height, width), dtype=np.uint8,
-                                          chunks=(chunk, height, width), **filters)
+                                          chunks=(chunk, height, width),
+                                          compression=self.compression)
             set_labels(frames, (FRAME, ROW, COL), "1")
             out[name] = {"frames": frames}
             for meta, (units, attrs) in _META.items():
@@ -606,8 +571,6 @@ class FrameWriter:
         except (OSError, RuntimeError) as exc:
             self._error = exc
         finally:
-            if self._compressor is not None:
-                self._compressor.shutdown(wait=True)
             try:
                 self._file.close()
             except (OSError, RuntimeError) as exc:
@@ -662,10 +625,6 @@ class FrameWriter:
             # one raw chunk per frame, handed to HDF5 as is: ~10x faster than a slab write
             for i, image in enumerate(buf.images):
                 frames.id.write_direct_chunk((start + i, 0, 0), np.ascontiguousarray(image))
-        elif self._compressor is not None:
-            # compressed side by side (zlib releases the GIL), written as finished chunks
-            for i, (chunk, mask) in enumerate(self._compressor.map(_deflate_chunk, buf.images)):
-                frames.id.write_direct_chunk((start + i, 0, 0), chunk, filter_mask=mask)
         else:
             frames[start:stop] = np.stack(buf.images)
         buf.images.clear()

@@ -235,7 +235,7 @@ def record(session_path: str | Path, cameras: Mapping[str, Camera],
     flush_interval_s
         Longest time between flushes of the file, s.
     compression
-        Frame compression (``None``, ``"deflate"`` or ``"lzf"``, see :class:`acq.frame_writer.FrameWriter`).
+        Frame compression (``None`` or ``"lzf"``).
     camera_attrs
         Attributes for each camera's group (model, serial, ...).
     stop

@@ -309,12 +309,9 @@ class Storage(_Model):
         Output folder; a relative path is relative to the working directory of the command.
     video
         How frames are stored while recording: "raw" (uncompressed pixels in the session,
-        HDF5 SWMR), "deflate" (the same with HDF5's standard lossless deflate filter, zlib
-        level 1, compressed on several cores: much smaller for mostly uniform images, and
-        read by any HDF5 tool), "lzf" (h5py's lossless LZF filter, compressed on one core
-        only, which a fast rig can outrun), "hdf5" (an alias of "raw"); "magicyuv" is
-        reserved for a live lossless video file (convert afterwards with ``lab transcode``
-        meanwhile).
+        HDF5 SWMR), "lzf" (the same with HDF5's lossless LZF filter: fast, and much smaller
+        for mostly uniform images), "hdf5" (an alias of "raw"); "magicyuv" is reserved for a
+        live lossless video file (convert afterwards with ``lab transcode`` meanwhile).
     queue_frames
         Bounded queue per camera writer, in frames (>= 4).
     min_free_gb
@@ -324,7 +321,7 @@ class Storage(_Model):
     """
 
     directory: _Str = "."
-    video: Literal["raw", "deflate", "lzf", "hdf5", "magicyuv"] = "raw"
+    video: Literal["raw", "lzf", "hdf5", "magicyuv"] = "raw"
     queue_frames: _Int = Field(default=256, ge=4)
     min_free_gb: _Float = Field(default=10.0, ge=0)
     flush_interval_s: _Float = Field(default=1.0, gt=0, le=1)

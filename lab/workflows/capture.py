@@ -38,7 +38,7 @@ from lab.session import Session
 log = logging.getLogger(__name__)
 
 #: Compression of the stored frames by ``[storage] video``: raw pixels, or lossless LZF.
-_COMPRESSION = {"raw": None, "hdf5": None, "lzf": "lzf", "deflate": "deflate"}
+_COMPRESSION = {"raw": None, "hdf5": None, "lzf": "lzf"}
 
 
 @dataclass(frozen=True)
@@ -97,7 +97,7 @@ def _compression(rig: Rig) -> str | None:
     video = rig.storage.video
     if video not in _COMPRESSION:
         raise ConfigError(f"{rig.source}: storage.video = {video!r} is not recorded live yet; use "
-                          "'raw', 'deflate' or 'lzf' and convert afterwards with `lab transcode`")
+                          "'raw' or 'lzf' and convert afterwards with `lab transcode`")
     return _COMPRESSION[video]
 
 
@@ -133,7 +133,7 @@ def capture_session(rig: Rig, out: str | Path, options: CaptureOptions, *,
     rate = rig.sync.frame_rate_hz
     disk = None
     if options.check_disk:
-        # compressed: the simulated images shrink 60-130x, real ones with sensor noise far less
+        # LZF: the simulated images shrink ~60x, real ones with sensor noise far less
         all_sim = all(c.backend == "sim" for c in rig.cameras)
         ratio = 0.2 if compression is not None and all_sim else 1.0
         need_gb = rig.data_rate_bytes_per_s() * options.duration_s * ratio / 1e9 + rig.storage.min_free_gb

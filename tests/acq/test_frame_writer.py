@@ -9,7 +9,6 @@ import subprocess
 import sys
 import textwrap
 import time
-import zlib
 from pathlib import Path
 
 import h5py
@@ -65,7 +64,7 @@ CHILD = textwrap.dedent("""
         os.replace(tmp, marker)
     writer = FrameWriter({path!r}, {{"cam0": (64, 80), "cam1": (64, 80)}},
                          flush_interval_s=0.15, buffer_frames=8, threaded={threaded},
-                         on_flush=on_flush, compression={compression!r})
+                         on_flush=on_flush)
     n = 0
     while True:
         for cam in (0, 1):
@@ -76,8 +75,7 @@ CHILD = textwrap.dedent("""
 """)
 
 
-def start_child(tmp_path: Path, path: Path, threaded: bool = False,
-                compression: str | None = None) -> tuple[subprocess.Popen[bytes], Path]:
+def start_child(tmp_path: Path, path: Path, threaded: bool = False) -> tuple[subprocess.Popen[bytes], Path]:
     marker = tmp_path / "flushed.json"
     (tmp_path / "tests_pattern.py").write_text(
         "import numpy as np\n" + textwrap.dedent(
@@ -87,8 +85,7 @@ def start_child(tmp_path: Path, path: Path, threaded: bool = False,
                 img[0, :4] = np.frombuffer(int(n).to_bytes(4, "little"), dtype=np.uint8)
                 return img
             """))
-    code = CHILD.format(root=str(ROOT), marker=str(marker), path=str(path), threaded=threaded,
-                        compression=compression)
+    code = CHILD.format(root=str(ROOT), marker=str(marker), path=str(path), threaded=threaded)
     env = dict(os.environ, PYTHONPATH=f"{tmp_path}{os.pathsep}{ROOT}")
     proc = subprocess.Popen([sys.executable, "-c", code], env=env, stderr=subprocess.PIPE)
     return proc, marker
@@ -111,12 +108,10 @@ def wait_for_flushes(proc: subprocess.Popen[bytes], marker: Path, flushes: int,
 # ---------------------------------------------------------------------- (a) round trip
 
 
-@pytest.mark.parametrize(("threaded", "compression"),
-                         [(False, None), (True, None), (True, "lzf"), (False, "deflate"), (True, "deflate")])
-def test_300_frames_of_two_cameras_read_back_exactly(session_path: Path, threaded: bool,
-                                                     compression: str | None) -> None:
+@pytest.mark.parametrize("threaded", [False, True])
+def test_300_frames_of_two_cameras_read_back_exactly(session_path: Path, threaded: bool) -> None:
     with FrameWriter(session_path, {"cam0": SHAPE, "cam1": SHAPE}, buffer_frames=16,
-                     threaded=threaded, queue_frames=1000, compression=compression,
+                     threaded=threaded, queue_frames=1000,
                      camera_attrs={"cam0": {"serial": "A1"}}) as writer:
         for n in range(300):
             for cam in (0, 1):
@@ -138,33 +133,6 @@ def test_300_frames_of_two_cameras_read_back_exactly(session_path: Path, threade
         assert s.describe("/acquisition/cameras/cam0/timestamp_ns").units == "ns"
         assert s.read_attrs("/acquisition/cameras/cam0")["serial"] == "A1"
         assert s.rig_toml == 'name = "test"\n'
-
-
-def test_deflate_chunks_are_standard_zlib_streams_and_incompressible_frames_stay_raw(
-        session_path: Path) -> None:
-    rng = np.random.default_rng(0)
-    noise = rng.integers(0, 256, SHAPE, dtype=np.uint8)          # does not shrink under zlib
-    with FrameWriter(session_path, {"cam0": SHAPE}, buffer_frames=4, compression="deflate",
-                     compress_threads=2) as writer:
-        for n in range(10):
-            writer.append("cam0", noise if n == 3 else pattern(n), n + 1, n, n)
-    with h5py.File(session_path, "r") as file:
-        frames = file["/acquisition/cameras/cam0/frames"]
-        assert frames.compression == "gzip" and frames.chunks == (1, *SHAPE)
-        for n in range(10):
-            mask, chunk = frames.id.read_direct_chunk((n, 0, 0))
-            expected = noise if n == 3 else pattern(n)
-            if n == 3:       # stored as is, the filter marked skipped, as HDF5 itself does
-                assert mask == 1 and chunk == expected.tobytes()
-            else:            # what any HDF5 reader's deflate filter inflates
-                assert mask == 0 and len(chunk) < expected.nbytes / 10
-                assert zlib.decompress(chunk) == expected.tobytes()
-            np.testing.assert_array_equal(frames[n], expected)
-
-
-def test_unknown_compression_is_refused(session_path: Path) -> None:
-    with pytest.raises(InputDataError, match="compression must be one of"):
-        FrameWriter(session_path, {"cam0": SHAPE}, compression="zstd")
 
 
 # ---------------------------------------------------------------------- (b) live reader
@@ -192,10 +160,10 @@ def test_swmr_reader_sees_the_recording_grow(tmp_path: Path, session_path: Path)
 # ---------------------------------------------------------------------- (c) crash
 
 
-@pytest.mark.parametrize(("threaded", "compression"), [(False, None), (True, None), (True, "deflate")])
+@pytest.mark.parametrize("threaded", [False, True])
 def test_sigkill_keeps_every_flushed_frame(tmp_path: Path, session_path: Path,
-                                           threaded: bool, compression: str | None) -> None:
-    proc, marker = start_child(tmp_path, session_path, threaded=threaded, compression=compression)
+                                           threaded: bool) -> None:
+    proc, marker = start_child(tmp_path, session_path, threaded=threaded)
     try:
         wait_for_flushes(proc, marker, 3)
     finally:
