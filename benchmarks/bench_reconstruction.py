@@ -130,6 +130,14 @@ def _reference_update_seconds(model, y, observed, smoothed_mean, smoothed_cov, s
     return statistics.median(times)
 
 
+def _e_steps(variant: str, iterations: int, final_pass: str) -> int:
+    """Filter + smoother passes over all frames of a temporal run: one per EM iteration, the
+    unscented final one, and the linearised one if it ran (the unit of "per step-iteration")."""
+    if variant not in ("acm", "temporal"):
+        return 1
+    return iterations + 1 + (final_pass == "linearised")
+
+
 def _speed_one(frames: int, chain_frames: int, chain_overlap: int, profile: bool,
                final_pass: str = "linearised") -> dict:
     import torch
@@ -154,8 +162,7 @@ def _speed_one(frames: int, chain_frames: int, chain_overlap: int, profile: bool
         profiler.disable()
     wall = time.perf_counter() - started
     seg = result.segments[0]
-    # filter + smoother passes over all frames: one per EM iteration, the final one, and the linearised one
-    e_steps = seg.iterations + 1 + (final_pass == "linearised")
+    e_steps = _e_steps("acm", seg.iterations, final_pass)
     error = np.linalg.norm(result.joints - truth["joints"], axis=-1)
     out = {"frames": frames, "chain_frames": chain_frames, "chain_overlap": chain_overlap, "final_pass": final_pass,
            "wall_s": wall, "em_iterations": seg.iterations,
@@ -392,7 +399,7 @@ def _real_one(session: Path, run: str, start: int, stop: int, step: int, variant
     return {"run": run, "step": step, "frames": len(frames), "variant": variant,
             "final_pass": final_pass if variant in ("acm", "temporal") else None, "left_out": leave_out,
             "wall_s": wall, "em_iterations": seg.iterations,
-            "ms_per_step_iteration": wall / (len(frames) * (seg.iterations + 1)) * 1e3,
+            "ms_per_step_iteration": wall / (len(frames) * _e_steps(variant, seg.iterations, final_pass)) * 1e3,
             "median_px": float(np.nanmedian(e)), "p95_px": float(np.nanpercentile(e, 95)), "points": int(e.size),
             "median_ci95_px": median_ci, "p95_ci95_px": p95_ci}
 

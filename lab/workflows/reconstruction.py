@@ -62,6 +62,8 @@ POOLED_UNCERTAINTY = ("mixture of {members} reconstructions, with the skeleton r
                       "sigma points through forward kinematics) + variance between the members' means; joints, "
                       "markers and angles are the members' mean, the state and the noise the main skeleton's")
 NO_UNCERTAINTY = "none (NaN): per-frame variants have no posterior"
+#: the value of an EM or final-pass attribute in a per-frame run
+PER_FRAME_NONE = "none (per-frame variant)"
 #: ``final_pass`` attribute of a temporal run.
 FINAL_PASSES_DESCRIBED: dict[str, str] = {
     "linearised": ("linearised: one more filter and RTS smoother with EM's noise, the measurement linearised by "
@@ -361,7 +363,7 @@ def reconstruct_session(session_path: str | os.PathLike[str], *, detections_run:
                   "max_iterations": options.em.max_iterations, "segment_frames": options.segment_frames,
                   "overlap_frames": options.overlap_frames, "chain_frames": options.chain_frames,
                   "chain_overlap": options.chain_overlap, "skeleton_members": members,
-                  "final_pass": options.final_pass if temporal else "none (per-frame variant)"}
+                  "final_pass": options.final_pass if temporal else PER_FRAME_NONE}
     log.info("reconstructing %d frames (%d to %d, step %d) of %s with the %s variant in %d segment(s)",
              len(inputs.frames), first, last, step, detections_path, options.variant, len(plan))
     began = time.perf_counter()
@@ -391,14 +393,14 @@ def reconstruct_session(session_path: str | os.PathLike[str], *, detections_run:
                     "detections_run": detections_path, "skeleton_run": skeleton_path,
                     "calibration_run": calibration_path, "confidence_threshold": options.confidence_threshold,
                     "start_frame": first, "stop_frame": last + 1, "step": int(step),
-                    "stop_rule": options.em.stop if temporal else "none (per-frame variant)",
+                    "stop_rule": options.em.stop if temporal else PER_FRAME_NONE,
                     "parameter_tolerance": options.em.parameter_tolerance,
                     "likelihood_tolerance": options.em.likelihood_tolerance,
                     "max_iterations": options.em.max_iterations, "segment_frames": options.segment_frames,
                     "overlap_frames": options.overlap_frames, "chain_frames": options.chain_frames,
                     "chain_overlap": options.chain_overlap, "initial_variance": options.initial_variance,
                     "final_pass": FINAL_PASSES_DESCRIBED[options.final_pass] if temporal
-                    else "none (per-frame variant)",
+                    else PER_FRAME_NONE,
                     "uncertainty": uncertainty, "skeleton_members": members, "wall_time_s": wall,
                     "failed_segments": len(failed), "skeleton": skeleton.name,
                     "state_names": space.state_names(), "joint_names": list(skeleton.joint_names),
