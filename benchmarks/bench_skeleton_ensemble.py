@@ -12,8 +12,16 @@ at dt = 5 and dt = 1 with all cameras: the reprojection
 errors of the pooled reconstruction against those of the run's skeleton alone, through the
 same workflow as ``lab reconstruct`` (``--skeleton-ensemble`` / ``--no-skeleton-ensemble``).
 
+``members``: 81600-82400 at dt = 5 with cam1 (camera 0) left out, reconstructed with the run's
+skeleton and with each bootstrap member ALONE (``recon.reconstruct.reconstruct``, the default
+options), then pooled: for each, the left-out p95, the median left-out error of the right
+fingers (the markers that only cam2 sees once cam1 is gone) and the member's metacarpal length.
+It shows whether the pooled tail comes from members that each place the one-camera hand better
+or from averaging members that disagree.
+
 Run:  .venv/bin/python benchmarks/bench_skeleton_ensemble.py simulated [--seeds 3] [--members 4]
       .venv/bin/python benchmarks/bench_skeleton_ensemble.py real [--members 4] [--phases]
+      .venv/bin/python benchmarks/bench_skeleton_ensemble.py members [--members 8]
 """
 
 from __future__ import annotations
@@ -122,6 +130,55 @@ def real(args: argparse.Namespace) -> None:
                                       "wall_s": round(outcome.wall_time_s, 1)}), flush=True)
 
 
+RIGHT_FINGERS = ("finger_R_001", "finger_R_002", "finger_R_003")
+
+
+def members(args: argparse.Namespace) -> None:
+    if not bench.DATA.exists():
+        print(f"skipped: {bench.DATA} not found")
+        return
+    from lab.session import Session
+    from lab.workflows.learning import learn_session_skeleton
+    from recon.reconstruct import reconstruct
+    from recon.session_io import read_skeleton_ensemble
+
+    run, start, stop, step, leave_out = "labels_dlc_081600_082400", 81600, 82400, 5, 0
+    with tempfile.TemporaryDirectory() as tmp:
+        session = bench._real_session(Path(tmp))
+        learn_session_skeleton(session, name="ensemble", ensemble_members=args.members, ensemble_seed=0)
+        skeleton, cameras, lengths, offsets, frames, uv, conf = bench.load_real(session, run, start, stop, step,
+                                                                                "ensemble")
+        with Session.open(session) as s:
+            ensemble = read_skeleton_ensemble(s, "ensemble")
+    confident = (np.isfinite(uv[..., 0]) & (conf > 0.9))[:, leave_out]
+    used = conf.copy()
+    used[:, leave_out] = 0.0
+    fingers = [skeleton.marker_names.index(m) for m in RIGHT_FINGERS]
+    metacarpal = list(skeleton.length_groups).index("metacarpal")
+    skeletons = [("run", lengths, offsets)] + [(k, ensemble.group_lengths[k], ensemble.marker_offsets[k])
+                                                for k in range(ensemble.members)]
+    uv_hats = []
+    for who, group_lengths, marker_offsets in skeletons:
+        started = time.perf_counter()
+        result = reconstruct(skeleton, cameras, frames, uv, used, group_lengths, marker_offsets)
+        wall = time.perf_counter() - started
+        uv_hats.append(result.reprojected_px)
+        error = np.linalg.norm(result.reprojected_px - uv, axis=-1)[:, leave_out]      # (T, M)
+        print(json.dumps({"skeleton": who, "metacarpal_mm": round(float(group_lengths[metacarpal]), 2),
+                          "em_iterations": result.segments[0].iterations,
+                          "log_likelihood": round(float(result.segments[0].log_likelihood[-1]), 1),
+                          "left_out_p95_px": round(float(np.percentile(error[confident], 95)), 2),
+                          "right_fingers_median_px": round(float(np.median(error[:, fingers][confident[:, fingers]])), 1),
+                          "wall_s": round(wall, 1)}), flush=True)
+    # the pooled reprojection: the mean over skeletons of the projected markers (the workflow pools
+    # the 3D markers first; the two differ by far less than the figures here)
+    error = np.linalg.norm(np.mean(uv_hats, axis=0) - uv, axis=-1)[:, leave_out]
+    print(json.dumps({"skeleton": "pooled (mean reprojection)", "skeletons": len(skeletons),
+                      "left_out_p95_px": round(float(np.percentile(error[confident], 95)), 2),
+                      "right_fingers_median_px": round(float(np.median(error[:, fingers][confident[:, fingers]])), 1)}),
+          flush=True)
+
+
 def _without_camera(session: Path, run: str, camera: str) -> str:
     from detect.observations import MarkerDetections
     from detect.session_io import read_detections, write_detections
@@ -141,14 +198,14 @@ def _without_camera(session: Path, run: str, camera: str) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("mode", choices=("simulated", "real"))
+    parser.add_argument("mode", choices=("simulated", "real", "members"))
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--members", type=int, default=4)
     parser.add_argument("--frames", type=int, default=600)
     parser.add_argument("--phases", action="store_true",
                         help="real: only 81600-82400 at dt = 5, from each of its five first frames")
     args = parser.parse_args()
-    simulated(args) if args.mode == "simulated" else real(args)
+    {"simulated": simulated, "real": real, "members": members}[args.mode](args)
 
 
 if __name__ == "__main__":
