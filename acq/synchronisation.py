@@ -473,7 +473,7 @@ class CameraReconciliation:
     stored
         Frames written to the session.
     dropped
-        Triggers without a frame.
+        Triggers without a frame (lost before the host: the camera or its link).
     duplicated
         Repeated deliveries.
     unmatched
@@ -492,10 +492,15 @@ class CameraReconciliation:
     drift_ppm: float
 
     @property
+    def not_stored(self) -> int:
+        """Frames the host received but did not write (e.g. dropped by a full writer queue)."""
+        return self.received - self.stored
+
+    @property
     def ok(self) -> bool:
         """Nothing lost, repeated or unexplained, and everything received stored."""
         return (self.dropped == 0 and self.duplicated == 0 and self.unmatched == 0
-                and self.stored == self.received)
+                and self.not_stored == 0)
 
 
 @dataclass(frozen=True)
@@ -551,23 +556,25 @@ class Reconciliation:
     def rows(self) -> list[tuple[str, ...]]:
         """The table as strings, header first: one row per camera, then triggers, IMU, FSYNC.
 
-        Columns: source, expected, received, stored, lost, duplicated, unmatched, drift_ppm
-        ("-" where a column does not apply).
+        Columns: source, expected, received, stored, lost, duplicated, unmatched, not_stored,
+        drift_ppm ("-" where a column does not apply). For a camera, "lost" counts triggers
+        whose frame never reached the host and "not_stored" frames that reached it but were not
+        written; for triggers, IMU packets and FSYNC marks "lost" is expected minus received.
         """
         header = ("source", "expected", "received", "stored", "lost", "duplicated", "unmatched",
-                  "drift_ppm")
+                  "not_stored", "drift_ppm")
         out: list[tuple[str, ...]] = [header]
         for c in self.cameras:
             drift = "-" if np.isnan(c.drift_ppm) else f"{c.drift_ppm:+.2f}"
             out.append((c.camera, str(c.expected), str(c.received), str(c.stored), str(c.dropped),
-                        str(c.duplicated), str(c.unmatched), drift))
+                        str(c.duplicated), str(c.unmatched), str(c.not_stored), drift))
         out.append(("triggers", str(self.triggers_sent), str(self.triggers_received), "-",
-                    str(self.triggers_lost), "-", "-", "-"))
+                    str(self.triggers_lost), "-", "-", "-", "-"))
         out.append(("imu", str(self.imu_packets_expected), str(self.imu_packets_received), "-",
-                    str(self.imu_packets_lost), "-", "-", "-"))
+                    str(self.imu_packets_lost), "-", "-", "-", "-"))
         if self.fsync_marks_expected is not None and self.fsync_marks_detected is not None:
             out.append(("fsync", str(self.fsync_marks_expected), str(self.fsync_marks_detected), "-",
-                        str(self.fsync_marks_missing), "-", "-", "-"))
+                        str(self.fsync_marks_missing), "-", "-", "-", "-"))
         return out
 
 

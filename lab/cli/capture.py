@@ -39,8 +39,7 @@ def print_reconciliation(console: object, analysis: object) -> None:
     for column in rows[0]:
         table.add_column(column, justify="left" if column == "source" else "right")
     for row in rows[1:]:
-        lost = row[4] not in ("0", "-") or row[5] not in ("0", "-") or row[6] not in ("0", "-") \
-            or (row[3] != "-" and row[3] != row[2])  # received but not stored (writer drops)
+        lost = any(value not in ("0", "-") for value in row[4:8])  # lost, duplicated, unmatched, not stored
         table.add_row(*row, style="red" if lost else None)
     console.print(table)
 
@@ -68,8 +67,8 @@ def capture(
 
     A live status line shows fps per camera, writer queue fill (and the fullest camera's), drops
     and disk rate. Ctrl-C stops cleanly. At the end a reconciliation table (per camera
-    expected / received / stored / lost / duplicated / unmatched frames, triggers, IMU packets,
-    FSYNC marks) is printed and stored in the session; a recording with losses or device
+    expected / received / stored / lost / duplicated / unmatched / not stored frames, triggers,
+    IMU packets, FSYNC marks) is printed and stored in the session; a recording with losses or device
     errors exits non-zero unless --allow-losses.
     """
     from rich.live import Live

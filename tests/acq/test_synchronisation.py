@@ -98,7 +98,7 @@ def test_drops_duplicates_disorder_and_a_stray_frame_are_reported_exactly(hour) 
     rows = table.rows()
     assert rows[0][0] == "source" and len({len(r) for r in rows}) == 1
     assert rows[1][0] == "fast" and rows[1][-1].startswith("+30.") and rows[2][-1].startswith("-30.")
-    assert ("imu", str(5 * N_HOUR), str(5 * N_HOUR - 3), "-", "3", "-", "-", "-") in rows
+    assert ("imu", str(5 * N_HOUR), str(5 * N_HOUR - 3), "-", "3", "-", "-", "-", "-") in rows
 
 
 def test_frames_lost_at_the_start_need_an_anchor() -> None:
@@ -121,7 +121,14 @@ def test_reconciliation_ok_and_bad_inputs() -> None:
     table = reconcile(1000, {"c": m}, {"c": 1000}, 5000, 5000,
                       fsync_marks_expected=1000, fsync_marks_detected=1000)
     assert table.ok and table.triggers_lost == 0
-    assert not reconcile(1000, {"c": m}, {"c": 999}, 5000, 5000).ok  # one frame not stored
+    assert table.cameras[0].not_stored == 0 and table.rows()[1][4:8] == ("0", "0", "0", "0")
+    writer_drops = reconcile(1000, {"c": m}, {"c": 958}, 5000, 5000)  # 42 frames received, not written
+    line = writer_drops.cameras[0]
+    assert not writer_drops.ok and (line.dropped, line.not_stored) == (0, 42)
+    header, row = writer_drops.rows()[:2]
+    assert dict(zip(header, row)) == {"source": "c", "expected": "1000", "received": "1000", "stored": "958",
+                                      "lost": "0", "duplicated": "0", "unmatched": "0", "not_stored": "42",
+                                      "drift_ppm": row[-1]}
     assert not reconcile(1001, {"c": m}, {"c": 1000}).ok  # a TRIGGER packet lost
     with pytest.raises(InputDataError, match="cameras differ"):
         reconcile(1000, {"c": m}, {"d": 1000})
