@@ -54,6 +54,7 @@ import numpy as np
 
 from lab.axes import COL, FRAME, ROW
 from lab.errors import DataLossError, HardwareError, InputDataError, SessionError
+from lab.hdf5_filters import FRAME_COMPRESSIONS, frame_filter, register_filters
 from lab.provenance import utc_now
 from lab.session_io import set_labels
 
@@ -76,6 +77,7 @@ _SENTINEL = object()
 
 
 def _superblock_version(path: Path) -> int:
+    register_filters()
     with h5py.File(path, "r") as file:
         return int(file.id.get_create_plist().get_version()[0])
 
@@ -164,6 +166,7 @@ def recover_recording(path: str | os.PathLike[str]) -> dict[str, int]:
         If the file cannot be read even in SWMR mode, or cannot be rewritten.
     """
     path = Path(path)
+    register_filters()
     tmp = path.with_name(f".{path.name}.recover-{uuid.uuid4().hex[:12]}")
     try:
         with h5py.File(path, "r", libver="latest", swmr=True) as src:
@@ -281,9 +284,10 @@ class FrameWriter:
         Called after every flush with the frames written per camera (in the writer's
         thread), e.g. to update a status display.
     compression
-        ``None`` (raw pixels, ``chunk_frames`` frames per chunk) or ``"lzf"`` (HDF5's
-        built-in lossless LZF filter, one frame per chunk; fast, and far smaller for
-        mostly uniform images).
+        ``None`` (raw pixels, ``chunk_frames`` frames per chunk), ``"lzf"`` (HDF5's
+        built-in lossless LZF filter) or ``"blosc"`` (Blosc-LZ4 with byte shuffle, from
+        ``hdf5plugin``: about 5x faster than LZF and smaller; :mod:`lab.hdf5_filters`);
+        compressed frames take one frame per chunk.
     streams
         Other growable datasets recorded alongside the frames (trigger and IMU packets):
         absolute path -> :class:`StreamSpec`. They are created before SWMR writing starts
@@ -308,9 +312,10 @@ class FrameWriter:
                  compression: str | None = None,
                  streams: Mapping[str, StreamSpec] | None = None) -> None:
         self.path = Path(path)
-        if compression not in (None, "lzf"):
-            raise InputDataError(f"frame compression must be None or 'lzf', got {compression!r}")
+        if compression not in FRAME_COMPRESSIONS:
+            raise InputDataError(f"frame compression must be one of {FRAME_COMPRESSIONS}, got {compression!r}")
         self.compression = compression
+        self._frame_filter = frame_filter(compression)   # DependencyError without hdf5plugin
         if not cameras:
             raise InputDataError("FrameWriter needs at least one camera")
         shapes: dict[str, tuple[int, int]] = {}
@@ -378,7 +383,7 @@ class FrameWriter:
             frames = group.create_dataset("frames", shape=(0, height, width),
                                           maxshape=(None, height, width), dtype=np.uint8,
                                           chunks=(chunk, height, width),
-                                          compression=self.compression)
+                                          **self._frame_filter)
             set_labels(frames, (FRAME, ROW, COL), "1")
             out[name] = {"frames": frames}
             for meta, (units, attrs) in _META.items():

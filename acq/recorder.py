@@ -136,7 +136,7 @@ class CaptureStatus:
         Camera name -> fraction of that camera's share of the queue in use, 0..1 (a camera
         at 1 loses frames while the others may still have room).
     disk_mb_s
-        Pixel data written per second since the last update, MB/s (before LZF compression).
+        Pixel data written per second since the last update, MB/s (before compression).
     imu_samples
         IMU packets received so far.
     """
@@ -235,7 +235,7 @@ def record(session_path: str | Path, cameras: Mapping[str, Camera],
     flush_interval_s
         Longest time between flushes of the file, s.
     compression
-        Frame compression (``None`` or ``"lzf"``).
+        Frame compression (``None``, ``"lzf"`` or ``"blosc"``: :mod:`lab.hdf5_filters`).
     camera_attrs
         Attributes for each camera's group (model, serial, ...).
     stop

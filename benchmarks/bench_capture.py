@@ -7,7 +7,7 @@ at 1 kHz. Reports per run: frames stored of those expected, losses (camera-side 
 queue), CPU use of the whole process tree (cores), the rate written to disk, and the
 latency from a frame's arrival on the host to the flush that made it durable.
 
-Writers: frames/s of the SWMR ``FrameWriter`` alone (synchronous / threaded, raw / LZF) on
+Writers: frames/s of the SWMR ``FrameWriter`` alone (synchronous / threaded, raw / LZF / Blosc) on
 rendered frames, as fast as it goes, median of ``--repeats``.
 
     .venv/bin/python benchmarks/bench_capture.py capture --video lzf --duration 60 --repeats 3
@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import resource
 import shutil
 import statistics
@@ -41,7 +42,7 @@ def capture_once(video: str, duration: float, folder: Path, firmware_sim: bool) 
     from lab.rig import parse_rig
     from lab.workflows.capture import CaptureOptions, capture_session
 
-    text = RIG.read_text().replace('video = "lzf"', f'video = "{video}"')
+    text = re.sub(r'^video = "[a-z0-9]+"', f'video = "{video}"', RIG.read_text(), count=1, flags=re.M)
     rig = parse_rig(text, source=str(RIG), base_dir=RIG.parent)
     out = folder / f"bench-{video}.h5"
     flushes: list[tuple[int, dict[str, int]]] = []
@@ -88,7 +89,8 @@ def writers(frames: int, repeats: int, folder: Path) -> None:
     scene = sim_scenes(load_rig(RIG), "animal", frames=frames)["cam0"]
     images = [scene.render(k) for k in range(frames)]
     print(f"FrameWriter, {frames} rendered 1280x1024 Mono8 frames, one camera, median of {repeats}")
-    for label, compression, chunk in (("raw", None, None), ("raw-slab32", None, 32), ("lzf", "lzf", None)):
+    for label, compression, chunk in (("raw", None, None), ("raw-slab32", None, 32), ("lzf", "lzf", None),
+                                     ("blosc", "blosc", None)):
         for threaded in (False, True):
             rates = []
             for _ in range(repeats):
@@ -111,7 +113,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="what", required=True)
     cap = sub.add_parser("capture")
-    cap.add_argument("--video", default="lzf", choices=["raw", "lzf"])
+    cap.add_argument("--video", default="lzf", choices=["raw", "lzf", "blosc"])
     cap.add_argument("--duration", type=float, default=60.0)
     cap.add_argument("--repeats", type=int, default=3)
     cap.add_argument("--python-sim", action="store_true", help="the Python twin instead of the firmware simulator")

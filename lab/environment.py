@@ -137,6 +137,7 @@ def collect_environment() -> EnvironmentReport:
         _core("opencv", "opencv-python-headless", _cv_detail),
         _core("onnxruntime", "onnxruntime", _ort_detail),
         _core("h5py", "h5py", _h5py_detail),
+        _core("hdf5plugin", "hdf5plugin"),
         _core("pydantic", "pydantic"),
         _core("typer", "typer"),
         _core("rich", "rich"),

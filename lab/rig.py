@@ -309,8 +309,10 @@ class Storage(_Model):
         Output folder; a relative path is relative to the working directory of the command.
     video
         How frames are stored while recording: "raw" (uncompressed pixels in the session,
-        HDF5 SWMR), "lzf" (the same with HDF5's lossless LZF filter: fast, and much smaller
-        for mostly uniform images), "hdf5" (an alias of "raw"); "magicyuv" is reserved for a
+        HDF5 SWMR), "lzf" (the same with HDF5's lossless LZF filter: much smaller for mostly
+        uniform images), "blosc" (lossless Blosc-LZ4 from the hdf5plugin package: about 5x
+        less CPU than LZF and smaller; readers need ``import hdf5plugin``, see
+        :mod:`lab.hdf5_filters`), "hdf5" (an alias of "raw"); "magicyuv" is reserved for a
         live lossless video file (convert afterwards with ``lab transcode`` meanwhile).
     queue_frames
         Bounded queue per camera writer, in frames (>= 4).
@@ -321,7 +323,7 @@ class Storage(_Model):
     """
 
     directory: _Str = "."
-    video: Literal["raw", "lzf", "hdf5", "magicyuv"] = "raw"
+    video: Literal["raw", "lzf", "blosc", "hdf5", "magicyuv"] = "raw"
     queue_frames: _Int = Field(default=256, ge=4)
     min_free_gb: _Float = Field(default=10.0, ge=0)
     flush_interval_s: _Float = Field(default=1.0, gt=0, le=1)

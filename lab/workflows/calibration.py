@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 
 from lab.errors import InputDataError, MissingDataError, RunExistsError
+from lab.hdf5_filters import register_filters
 from lab.rig import Rig, parse_rig
 from lab.session import Session, check_run_name
 from recon.calibration.solve import (
@@ -75,6 +76,7 @@ class FrameSource:
 
         path = Path(path)
         positions: dict[str, np.ndarray] = {}
+        register_filters()
         try:
             with h5py.File(path, "r") as file:
                 for camera in cameras:
@@ -129,6 +131,7 @@ class FrameSource:
         if self.dataset:
             import h5py
 
+            register_filters()
             with h5py.File(self.path, "r") as file:
                 frames = file[self.dataset]
                 for row in self.rows[::step]:

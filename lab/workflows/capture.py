@@ -31,6 +31,7 @@ from acq.rig_devices import (
 from acq.sim_live import CameraFaults, SimTriggerLine
 from lab import __version__
 from lab.errors import ConfigError, LabError, SessionError
+from lab.hdf5_filters import frame_filter
 from lab.provenance import utc_now
 from lab.rig import Rig
 from lab.session import Session
@@ -38,7 +39,7 @@ from lab.session import Session
 log = logging.getLogger(__name__)
 
 #: Compression of the stored frames by ``[storage] video``: raw pixels, or lossless LZF.
-_COMPRESSION = {"raw": None, "hdf5": None, "lzf": "lzf"}
+_COMPRESSION = {"raw": None, "hdf5": None, "lzf": "lzf", "blosc": "blosc"}
 
 
 @dataclass(frozen=True)
@@ -97,7 +98,7 @@ def _compression(rig: Rig) -> str | None:
     video = rig.storage.video
     if video not in _COMPRESSION:
         raise ConfigError(f"{rig.source}: storage.video = {video!r} is not recorded live yet; use "
-                          "'raw' or 'lzf' and convert afterwards with `lab transcode`")
+                          "'raw', 'lzf' or 'blosc' and convert afterwards with `lab transcode`")
     return _COMPRESSION[video]
 
 
@@ -129,11 +130,12 @@ def capture_session(rig: Rig, out: str | Path, options: CaptureOptions, *,
     if rig.toml_text is None:
         raise ConfigError(f"{rig.source}: the rig's text is needed to record it in the session")
     compression = _compression(rig)
+    frame_filter(compression)          # a missing hdf5plugin fails here, before any device starts
     _check_recordable(rig)
     rate = rig.sync.frame_rate_hz
     disk = None
     if options.check_disk:
-        # LZF: the simulated images shrink ~60x, real ones with sensor noise far less
+        # LZF / Blosc: the simulated images shrink 60-100x, real ones with sensor noise far less
         all_sim = all(c.backend == "sim" for c in rig.cameras)
         ratio = 0.2 if compression is not None and all_sim else 1.0
         need_gb = rig.data_rate_bytes_per_s() * options.duration_s * ratio / 1e9 + rig.storage.min_free_gb

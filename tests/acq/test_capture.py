@@ -153,8 +153,9 @@ def stored_frames(path: Path, camera: str) -> tuple[np.ndarray, np.ndarray]:
         return stamped, group["trigger_index"][:]
 
 
-def test_clean_capture_with_firmware_simulator(tmp_path: Path, firmware_sim: Path) -> None:
-    rig = parse_rig(rig_text(), source="rig.toml")
+@pytest.mark.parametrize("video", ["lzf", "blosc"])
+def test_clean_capture_with_firmware_simulator(tmp_path: Path, firmware_sim: Path, video: str) -> None:
+    rig = parse_rig(rig_text(video=video), source="rig.toml")
     out = tmp_path / "s.h5"
     summary = capture_session(rig, out, CaptureOptions(duration_s=2.0, check_disk=False))
     assert "firmware simulator" in summary.master
@@ -182,6 +183,10 @@ def test_clean_capture_with_firmware_simulator(tmp_path: Path, firmware_sim: Pat
         assert np.all((stamps[sample] - trig >= 0) & (stamps[sample] - trig < 1_000_000))
         assert s.read_attrs("/acquisition/imu/imu_tibia_L")["placement"] == "tibia_L"
         assert [r["command"] for r in s.provenance()] == ["capture"]
+        frames = s.describe("/acquisition/cameras/cam0/frames")
+        assert frames.shape == (200, 256, 320)
+    with h5py.File(out, "r") as file:   # the filter the rig asked for is the one stored
+        assert ({"lzf": "lzf", "blosc": "32001"}[video]) in file["/acquisition/cameras/cam0/frames"]._filters
     assert read_reconciliation(out)["ok"] is True
 
 

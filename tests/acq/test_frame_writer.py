@@ -17,7 +17,8 @@ import pytest
 
 from acq.disk_check import check_disk, measure_write_rate
 from acq.frame_writer import FrameWriter, StreamSpec, complete_frames, recover_recording
-from lab.errors import DataLossError, HardwareError, InputDataError, SessionError
+from lab.errors import DataLossError, DependencyError, HardwareError, InputDataError, SessionError
+from lab.hdf5_filters import register_filters
 from lab.session import Session
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -64,7 +65,7 @@ CHILD = textwrap.dedent("""
         os.replace(tmp, marker)
     writer = FrameWriter({path!r}, {{"cam0": (64, 80), "cam1": (64, 80)}},
                          flush_interval_s=0.15, buffer_frames=8, threaded={threaded},
-                         on_flush=on_flush)
+                         on_flush=on_flush, compression={compression!r})
     n = 0
     while True:
         for cam in (0, 1):
@@ -75,7 +76,8 @@ CHILD = textwrap.dedent("""
 """)
 
 
-def start_child(tmp_path: Path, path: Path, threaded: bool = False) -> tuple[subprocess.Popen[bytes], Path]:
+def start_child(tmp_path: Path, path: Path, threaded: bool = False,
+                compression: str | None = None) -> tuple[subprocess.Popen[bytes], Path]:
     marker = tmp_path / "flushed.json"
     (tmp_path / "tests_pattern.py").write_text(
         "import numpy as np\n" + textwrap.dedent(
@@ -85,7 +87,8 @@ def start_child(tmp_path: Path, path: Path, threaded: bool = False) -> tuple[sub
                 img[0, :4] = np.frombuffer(int(n).to_bytes(4, "little"), dtype=np.uint8)
                 return img
             """))
-    code = CHILD.format(root=str(ROOT), marker=str(marker), path=str(path), threaded=threaded)
+    code = CHILD.format(root=str(ROOT), marker=str(marker), path=str(path), threaded=threaded,
+                        compression=compression)
     env = dict(os.environ, PYTHONPATH=f"{tmp_path}{os.pathsep}{ROOT}")
     proc = subprocess.Popen([sys.executable, "-c", code], env=env, stderr=subprocess.PIPE)
     return proc, marker
@@ -108,10 +111,12 @@ def wait_for_flushes(proc: subprocess.Popen[bytes], marker: Path, flushes: int,
 # ---------------------------------------------------------------------- (a) round trip
 
 
-@pytest.mark.parametrize("threaded", [False, True])
-def test_300_frames_of_two_cameras_read_back_exactly(session_path: Path, threaded: bool) -> None:
+@pytest.mark.parametrize(("threaded", "compression"),
+                         [(False, None), (True, None), (True, "lzf"), (False, "blosc"), (True, "blosc")])
+def test_300_frames_of_two_cameras_read_back_exactly(session_path: Path, threaded: bool,
+                                                     compression: str | None) -> None:
     with FrameWriter(session_path, {"cam0": SHAPE, "cam1": SHAPE}, buffer_frames=16,
-                     threaded=threaded, queue_frames=1000,
+                     threaded=threaded, queue_frames=1000, compression=compression,
                      camera_attrs={"cam0": {"serial": "A1"}}) as writer:
         for n in range(300):
             for cam in (0, 1):
@@ -123,6 +128,10 @@ def test_300_frames_of_two_cameras_read_back_exactly(session_path: Path, threade
         for cam in (0, 1):
             group = file[f"/acquisition/cameras/cam{cam}"]
             assert group["frames"].shape == (300, *SHAPE)
+            # the filter actually stored: none, HDF5's LZF (32000) or Blosc (32001)
+            filters = set(group["frames"]._filters)
+            assert filters & {"lzf", "32000", "32001"} == \
+                {None: set(), "lzf": {"lzf"}, "blosc": {"32001"}}[compression]
             assert complete_frames(group) == 300
             check_frames(group, 300, cam)
             assert group.attrs["frame_count"] == 300
@@ -133,6 +142,38 @@ def test_300_frames_of_two_cameras_read_back_exactly(session_path: Path, threade
         assert s.describe("/acquisition/cameras/cam0/timestamp_ns").units == "ns"
         assert s.read_attrs("/acquisition/cameras/cam0")["serial"] == "A1"
         assert s.rig_toml == 'name = "test"\n'
+
+
+def test_blosc_frames_read_back_in_a_fresh_process_through_session_open(session_path: Path) -> None:
+    """A reader that never imports hdf5plugin itself still decodes Blosc frames: Session.open
+    registers the filter."""
+    with FrameWriter(session_path, {"cam0": SHAPE}, compression="blosc") as writer:
+        for n in range(20):
+            writer.append("cam0", pattern(n), n + 1, n, n)
+    code = textwrap.dedent(f"""
+        import sys; sys.path.insert(0, {str(ROOT)!r})
+        from lab.session import Session
+        with Session.open({str(session_path)!r}) as s:
+            frames = s.read_array("/acquisition/cameras/cam0/frames").data
+        assert "hdf5plugin" in sys.modules
+        print(int(frames[:, 0, 0].sum()), int(frames[:, 1:, :].sum()))
+    """)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    expected = np.stack([pattern(n) for n in range(20)])
+    assert out.stdout.split() == [str(int(expected[:, 0, 0].sum())), str(int(expected[:, 1:, :].sum()))]
+
+
+def test_blosc_without_hdf5plugin_is_a_clear_dependency_error(session_path: Path,
+                                                              monkeypatch: pytest.MonkeyPatch) -> None:
+    import lab.hdf5_filters as filters
+
+    monkeypatch.setattr(filters, "register_filters", lambda: False)
+    with pytest.raises(DependencyError, match="hdf5plugin"):
+        FrameWriter(session_path, {"cam0": SHAPE}, compression="blosc")
+    with pytest.raises(InputDataError, match="frame compression"):
+        FrameWriter(session_path, {"cam0": SHAPE}, compression="gzip")
+    with h5py.File(session_path, "r") as file:
+        assert "/acquisition" not in file   # nothing was created
 
 
 # ---------------------------------------------------------------------- (b) live reader
@@ -160,10 +201,11 @@ def test_swmr_reader_sees_the_recording_grow(tmp_path: Path, session_path: Path)
 # ---------------------------------------------------------------------- (c) crash
 
 
-@pytest.mark.parametrize("threaded", [False, True])
+@pytest.mark.parametrize(("threaded", "compression"), [(False, None), (True, None), (True, "blosc")])
 def test_sigkill_keeps_every_flushed_frame(tmp_path: Path, session_path: Path,
-                                           threaded: bool) -> None:
-    proc, marker = start_child(tmp_path, session_path, threaded=threaded)
+                                           threaded: bool, compression: str | None) -> None:
+    register_filters()   # this process reads the file with plain h5py below
+    proc, marker = start_child(tmp_path, session_path, threaded=threaded, compression=compression)
     try:
         wait_for_flushes(proc, marker, 3)
     finally:

@@ -28,7 +28,7 @@ def test_check_sim_rig_prints_report(capsys: Capsys) -> None:
     assert "1280x1024" in out and "Mono8" in out and "2500" in out and "Line0" in out
     assert "sync: sim, port auto, 100 Hz (period 10000 us), pulse 1000 us" in flat
     assert "imu_tibia_L: tibia_L, 1000 Hz, +-2000 dps, +-16 g" in flat
-    assert "storage: ., video lzf, queue 256 frames" in flat
+    assert "storage: ., video blosc, queue 256 frames" in flat
     assert "devices" in out and "simulated camera (built in)" in out
     assert "calibration board: charuco 5x7 squares of 40 mm, markers 30 mm, DICT_4X4_50" in flat
     assert "animal: rat, 300 g, skeleton built-in 'acm-rodent'" in flat
