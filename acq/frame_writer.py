@@ -286,7 +286,7 @@ class FrameWriter:
     compression
         ``None`` (raw pixels, ``chunk_frames`` frames per chunk), ``"lzf"`` (HDF5's
         built-in lossless LZF filter) or ``"blosc"`` (Blosc-LZ4 with byte shuffle, from
-        ``hdf5plugin``: about 5x faster than LZF and smaller; :mod:`lab.hdf5_filters`);
+        ``hdf5plugin``: about 4x faster than LZF and smaller; :mod:`lab.hdf5_filters`);
         compressed frames take one frame per chunk.
     streams
         Other growable datasets recorded alongside the frames (trigger and IMU packets):
@@ -626,7 +626,7 @@ class FrameWriter:
         ds = self._ds[camera]
         frames = ds["frames"]
         frames.resize(stop, axis=0)
-        if frames.chunks[0] == 1 and frames.compression is None:
+        if frames.chunks[0] == 1 and self.compression is None:
             # one raw chunk per frame, handed to HDF5 as is: ~10x faster than a slab write
             for i, image in enumerate(buf.images):
                 frames.id.write_direct_chunk((start + i, 0, 0), np.ascontiguousarray(image))

@@ -51,7 +51,7 @@ from lab.errors import (
     RunExistsError,
     SessionError,
 )
-from lab.hdf5_filters import register_filters
+from lab.hdf5_filters import register_filters, require_filters
 from lab.provenance import utc_now
 from lab.session import Session
 
@@ -371,6 +371,7 @@ def _transcode_camera(group: h5py.Group, session_path: Path, cam: str, total: in
                       pixel_format: str, target: Path, codec: str, verify: bool,
                       block_frames: int, progress: Progress | None) -> TranscodeResult:
     frames = group["frames"]
+    require_filters(frames, str(session_path))
     fps = _fps(group)
 
     def report(done: int, stage: str) -> None:

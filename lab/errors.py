@@ -94,10 +94,11 @@ class HardwareError(LabError):
 
 
 class DependencyError(LabError):
-    """An optional dependency (an extra such as ``kinelab[basler]``) is not installed."""
+    """A dependency is not installed: an optional one (an extra such as ``kinelab[basler]``), or
+    one a session's data need (``hdf5plugin`` for Blosc-compressed frames)."""
 
     exit_code = 7
-    summary = "missing optional dependency"
+    summary = "missing dependency"
 
 
 class NumericalError(LabError):
@@ -123,7 +124,8 @@ EXIT_CODES: dict[int, str] = {
     SessionError.exit_code: "session file problem (not a session, unknown schema, run exists, data missing)",
     InputDataError.exit_code: "invalid input data file",
     HardwareError.exit_code: "hardware problem (device missing, unresponsive, protocol violation)",
-    DependencyError.exit_code: "optional dependency missing (install the named extra)",
+    DependencyError.exit_code: "dependency missing (install the named extra or package, e.g. hdf5plugin for "
+                               "Blosc-compressed frames)",
     NumericalError.exit_code: "numerical failure (diverged, singular, non-finite result)",
     DataLossError.exit_code: "recording lost data and losses were not allowed",
     INTERNAL_ERROR_EXIT_CODE: "internal error (a bug in kinelab: please report it with the traceback)",

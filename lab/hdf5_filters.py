@@ -2,9 +2,9 @@
 
 ``"lzf"`` is built into h5py. ``"blosc"`` is the Blosc meta-compressor with its LZ4 codec and
 byte shuffle, registered with HDF5 by the ``hdf5plugin`` package (filter id 32001, the one
-every Blosc-aware HDF5 reader uses). On the 2-core AMD test machine it compresses a rendered
-1280 x 1024 frame in 0.55 ms against LZF's 2.8 ms, to about half LZF's size
-(``benchmarks/RESULTS.md``, capture section).
+every Blosc-aware HDF5 reader uses). On the 2-core AMD test machine the frame writer stores
+rendered 1280 x 1024 frames about 4x faster with it than with LZF, into a file about 1.7x
+smaller (``benchmarks/RESULTS.md``, capture section).
 
 Any program that reads a Blosc-compressed session needs the filter registered: in Python,
 ``import hdf5plugin`` before opening the file (kinelab does it wherever it opens a session);
@@ -17,6 +17,8 @@ from __future__ import annotations
 import functools
 import logging
 from typing import Any
+
+import h5py
 
 from lab.errors import DependencyError
 
@@ -48,6 +50,16 @@ def register_filters() -> bool:
 def frame_filter(compression: str | None) -> dict[str, Any]:
     """Keyword arguments of ``h5py.Group.create_dataset`` for one compression of frames.
 
+    Parameters
+    ----------
+    compression
+        One of :data:`FRAME_COMPRESSIONS`.
+
+    Returns
+    -------
+    dict
+        ``compression`` (and ``compression_opts``) for ``create_dataset``.
+
     Raises
     ------
     ValueError
@@ -65,3 +77,28 @@ def frame_filter(compression: str | None) -> dict[str, Any]:
     import hdf5plugin
 
     return dict(hdf5plugin.Blosc(cname=BLOSC_CODEC, clevel=BLOSC_LEVEL, shuffle=hdf5plugin.Blosc.SHUFFLE))
+
+
+def require_filters(dataset: h5py.Dataset, file: str) -> None:
+    """Check that HDF5 can decode every filter of ``dataset`` before it is read.
+
+    Parameters
+    ----------
+    dataset
+        An open dataset.
+    file
+        The file's path, for the message.
+
+    Raises
+    ------
+    DependencyError
+        If a filter (e.g. Blosc, id 32001) is not available even after :func:`register_filters`.
+    """
+    plist = dataset.id.get_create_plist()
+    for index in range(plist.get_nfilters()):
+        code, _flags, _values, name = plist.get_filter(index)
+        if h5py.h5z.filter_avail(code) or (register_filters() and h5py.h5z.filter_avail(code)):
+            continue
+        label = name.decode(errors="replace") if isinstance(name, bytes) else str(name)
+        raise DependencyError(f"'{file}': dataset '{dataset.name}' is compressed with HDF5 filter {code} "
+                              f"({label}), which this installation cannot decode: pip install hdf5plugin")

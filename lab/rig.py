@@ -310,7 +310,7 @@ class Storage(_Model):
     video
         How frames are stored while recording: "raw" (uncompressed pixels in the session,
         HDF5 SWMR), "lzf" (the same with HDF5's lossless LZF filter: much smaller for mostly
-        uniform images), "blosc" (lossless Blosc-LZ4 from the hdf5plugin package: about 5x
+        uniform images), "blosc" (lossless Blosc-LZ4 from the hdf5plugin package: about 4x
         less CPU than LZF and smaller; readers need ``import hdf5plugin``, see
         :mod:`lab.hdf5_filters`), "hdf5" (an alias of "raw"); "magicyuv" is reserved for a
         live lossless video file (convert afterwards with ``lab transcode`` meanwhile).

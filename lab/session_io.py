@@ -20,7 +20,7 @@ import numpy as np
 from lab import __version__
 from lab.axes import check_dims, check_units
 from lab.errors import MissingDataError, NotASessionError, SchemaVersionError, SessionError
-from lab.hdf5_filters import register_filters
+from lab.hdf5_filters import register_filters, require_filters
 
 log = logging.getLogger(__name__)
 
@@ -347,11 +347,14 @@ def read_labeled(obj: h5py.Group | h5py.Dataset, file: Path) -> LabeledArray:
         If ``obj`` is a group (the message lists its members).
     SessionError
         If ``dims`` or ``units`` is missing or ``dims`` disagrees with the shape.
+    DependencyError
+        If the dataset is compressed with a filter this installation cannot decode.
     """
     if isinstance(obj, h5py.Group):
         members = ", ".join(visible_members(obj)) or "nothing"
         raise MissingDataError(f"'{obj.name}' in '{file}' is a group, not a dataset; it holds: "
                                f"{members}")
+    require_filters(obj, str(file))
     if h5py.check_string_dtype(obj.dtype):
         raw = obj.asstr()[()]
         data = np.asarray(raw, dtype=str) if np.size(raw) else np.empty(obj.shape, dtype=str)

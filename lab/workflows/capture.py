@@ -38,7 +38,7 @@ from lab.session import Session
 
 log = logging.getLogger(__name__)
 
-#: Compression of the stored frames by ``[storage] video``: raw pixels, or lossless LZF.
+#: Compression of the stored frames by ``[storage] video``: raw pixels, lossless LZF or Blosc.
 _COMPRESSION = {"raw": None, "hdf5": None, "lzf": "lzf", "blosc": "blosc"}
 
 
@@ -116,6 +116,8 @@ def capture_session(rig: Rig, out: str | Path, options: CaptureOptions, *,
         A device is missing or misbehaves at start, or the disk is too slow or full.
     ConfigError
         A rig setting the recorder cannot honour.
+    DependencyError
+        ``[storage] video = "blosc"`` without the hdf5plugin package (before any device starts).
     """
     out = Path(out)
     if options.duration_s <= 0:

@@ -32,7 +32,7 @@ from acq.rig_devices import FIRMWARE_SIM
 from acq.sim_live import CameraFaults
 from acq.sim_scene import read_index
 from lab.cli.main import run
-from lab.errors import INTERRUPTED_EXIT_CODE, DataLossError, HardwareError
+from lab.errors import INTERRUPTED_EXIT_CODE, DataLossError, DependencyError, HardwareError
 from lab.rig import parse_rig
 from lab.session import Session
 from lab.workflows.capture import CaptureOptions, capture_session
@@ -268,6 +268,25 @@ def test_port_that_is_not_a_teensy(tmp_path: Path, capsys: pytest.CaptureFixture
         os.close(slave)
     assert code == HardwareError.exit_code
     assert out.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["rig.toml", "s.h5"]
+
+
+def test_blosc_without_hdf5plugin_fails_before_any_device_starts(tmp_path: Path,
+                                                                 monkeypatch: pytest.MonkeyPatch,
+                                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    from lab.hdf5_filters import register_filters
+
+    rig = write_rig(tmp_path, video="blosc")
+    out = tmp_path / "s.h5"
+    monkeypatch.setitem(sys.modules, "hdf5plugin", None)      # import hdf5plugin now fails
+    register_filters.cache_clear()
+    try:
+        code = run(["-q", "capture", "--rig", str(rig), "--duration", "1", "--out", str(out), "--python-sim",
+                    "--no-disk-check"])
+    finally:
+        register_filters.cache_clear()
+    err = capsys.readouterr().err
+    assert code == DependencyError.exit_code and "hdf5plugin" in err and "Traceback" not in err
+    assert not out.exists() and not list(tmp_path.glob(".s.h5*"))   # nothing recorded, nothing half-written
 
 
 def test_camera_missing_at_start(tmp_path: Path) -> None:

@@ -132,6 +132,9 @@ def test_300_frames_of_two_cameras_read_back_exactly(session_path: Path, threade
             filters = set(group["frames"]._filters)
             assert filters & {"lzf", "32000", "32001"} == \
                 {None: set(), "lzf": {"lzf"}, "blosc": {"32001"}}[compression]
+            # ... and the chunks on disk are compressed (or exactly raw)
+            stored = group["frames"].id.get_chunk_info(0).size
+            assert stored == SHAPE[0] * SHAPE[1] if compression is None else stored < SHAPE[0] * SHAPE[1] // 4
             assert complete_frames(group) == 300
             check_frames(group, 300, cam)
             assert group.attrs["frame_count"] == 300
@@ -165,15 +168,32 @@ def test_blosc_frames_read_back_in_a_fresh_process_through_session_open(session_
 
 def test_blosc_without_hdf5plugin_is_a_clear_dependency_error(session_path: Path,
                                                               monkeypatch: pytest.MonkeyPatch) -> None:
-    import lab.hdf5_filters as filters
-
-    monkeypatch.setattr(filters, "register_filters", lambda: False)
-    with pytest.raises(DependencyError, match="hdf5plugin"):
-        FrameWriter(session_path, {"cam0": SHAPE}, compression="blosc")
+    monkeypatch.setitem(sys.modules, "hdf5plugin", None)      # import hdf5plugin now fails
+    register_filters.cache_clear()
+    try:
+        with pytest.raises(DependencyError, match="hdf5plugin"):
+            FrameWriter(session_path, {"cam0": SHAPE}, compression="blosc")
+    finally:
+        register_filters.cache_clear()
     with pytest.raises(InputDataError, match="frame compression"):
         FrameWriter(session_path, {"cam0": SHAPE}, compression="gzip")
     with h5py.File(session_path, "r") as file:
         assert "/acquisition" not in file   # nothing was created
+
+
+def test_reading_blosc_frames_without_the_filter_names_the_file_and_dataset(
+        session_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import lab.hdf5_filters as filters
+
+    with FrameWriter(session_path, {"cam0": SHAPE}, compression="blosc") as writer:
+        writer.append("cam0", pattern(0), 1, 0, 0)
+    available = h5py.h5z.filter_avail
+    monkeypatch.setattr(h5py.h5z, "filter_avail", lambda code: code != 32001 and available(code))
+    monkeypatch.setattr(filters, "register_filters", lambda: False)
+    with Session.open(session_path) as s:
+        assert s.read_array("/acquisition/cameras/cam0/frame_id").data.tolist() == [1]  # unfiltered: fine
+        with pytest.raises(DependencyError, match=r"s\.h5.*/acquisition/cameras/cam0/frames.*32001.*hdf5plugin"):
+            s.read_array("/acquisition/cameras/cam0/frames")
 
 
 # ---------------------------------------------------------------------- (b) live reader
@@ -232,6 +252,7 @@ def test_sigkill_keeps_every_flushed_frame(tmp_path: Path, session_path: Path,
     with h5py.File(session_path, "r") as file:
         for cam in (0, 1):
             group = file[f"/acquisition/cameras/cam{cam}"]
+            assert ("32001" in group["frames"]._filters) == (compression == "blosc")  # kept by recovery
             assert {group[d].shape[0] for d in ("frames", "frame_id", "host_ns")} \
                 == {kept[f"cam{cam}"]}
             check_frames(group, kept[f"cam{cam}"], cam)
