@@ -77,13 +77,13 @@ _SENTINEL = object()
 
 
 def _superblock_version(path: Path) -> int:
-    register_filters()
     with h5py.File(path, "r") as file:
         return int(file.id.get_create_plist().get_version()[0])
 
 
 def _copy_file(src: h5py.File, dst_path: Path, lengths: Mapping[str, int] | None = None) -> None:
     """Copy ``src`` into a new ``libver="latest"`` file; ``lengths`` truncates cameras."""
+    register_filters()   # the frames may be Blosc-compressed
     with h5py.File(dst_path, "w", libver="latest") as dst:
         for key, value in src.attrs.items():
             dst.attrs[key] = value
@@ -166,7 +166,6 @@ def recover_recording(path: str | os.PathLike[str]) -> dict[str, int]:
         If the file cannot be read even in SWMR mode, or cannot be rewritten.
     """
     path = Path(path)
-    register_filters()
     tmp = path.with_name(f".{path.name}.recover-{uuid.uuid4().hex[:12]}")
     try:
         with h5py.File(path, "r", libver="latest", swmr=True) as src:

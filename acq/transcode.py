@@ -51,7 +51,7 @@ from lab.errors import (
     RunExistsError,
     SessionError,
 )
-from lab.hdf5_filters import register_filters, require_filters
+from lab.hdf5_filters import require_filters
 from lab.provenance import utc_now
 from lab.session import Session
 
@@ -332,7 +332,6 @@ def transcode_session(session_path: str | os.PathLike[str], *,
     results: list[TranscodeResult] = []
     try:
         # Frames are read block by block with h5py (Session reads whole datasets), read-only.
-        register_filters()
         with h5py.File(session_path, "r") as file:
             for cam, total in chosen.items():
                 results.append(_transcode_camera(

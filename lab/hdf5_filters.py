@@ -7,7 +7,8 @@ rendered 1280 x 1024 frames about 4x faster with it than with LZF, into a file a
 smaller (``benchmarks/RESULTS.md``, capture section).
 
 Any program that reads a Blosc-compressed session needs the filter registered: in Python,
-``import hdf5plugin`` before opening the file (kinelab does it wherever it opens a session);
+``import hdf5plugin`` before reading (kinelab checks and registers it with
+:func:`require_filters` before it reads a filtered dataset, and before writing or copying frames);
 HDF5 tools find it through ``HDF5_PLUGIN_PATH=$(python -c "import hdf5plugin;
 print(hdf5plugin.PLUGIN_PATH)")``.
 """

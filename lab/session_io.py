@@ -20,7 +20,7 @@ import numpy as np
 from lab import __version__
 from lab.axes import check_dims, check_units
 from lab.errors import MissingDataError, NotASessionError, SchemaVersionError, SessionError
-from lab.hdf5_filters import register_filters, require_filters
+from lab.hdf5_filters import require_filters
 
 log = logging.getLogger(__name__)
 
@@ -399,7 +399,6 @@ def h5_open(path: Path, mode: str) -> h5py.File:
     NotASessionError
         If HDF5 cannot read it (damaged or truncated).
     """
-    register_filters()   # frames may be Blosc-compressed (lab.hdf5_filters)
     try:
         return h5py.File(path, mode)
     except OSError as exc:

@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 
 from lab.errors import InputDataError, MissingDataError, RunExistsError
-from lab.hdf5_filters import register_filters
+from lab.hdf5_filters import require_filters
 from lab.rig import Rig, parse_rig
 from lab.session import Session, check_run_name
 from recon.calibration.solve import (
@@ -76,7 +76,6 @@ class FrameSource:
 
         path = Path(path)
         positions: dict[str, np.ndarray] = {}
-        register_filters()
         try:
             with h5py.File(path, "r") as file:
                 for camera in cameras:
@@ -131,9 +130,9 @@ class FrameSource:
         if self.dataset:
             import h5py
 
-            register_filters()
             with h5py.File(self.path, "r") as file:
                 frames = file[self.dataset]
+                require_filters(frames, str(self.path))
                 for row in self.rows[::step]:
                     yield frames[row]
             return

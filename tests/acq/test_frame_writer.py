@@ -148,8 +148,8 @@ def test_300_frames_of_two_cameras_read_back_exactly(session_path: Path, threade
 
 
 def test_blosc_frames_read_back_in_a_fresh_process_through_session_open(session_path: Path) -> None:
-    """A reader that never imports hdf5plugin itself still decodes Blosc frames: Session.open
-    registers the filter."""
+    """A reader that never imports hdf5plugin itself still decodes Blosc frames: reading through
+    the session registers the filter."""
     with FrameWriter(session_path, {"cam0": SHAPE}, compression="blosc") as writer:
         for n in range(20):
             writer.append("cam0", pattern(n), n + 1, n, n)
