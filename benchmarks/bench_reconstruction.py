@@ -208,7 +208,8 @@ def speed(args: argparse.Namespace) -> None:
     wall = statistics.median(r["wall_s"] for r in runs)
     per = statistics.median(r["ms_per_step_iteration"] for r in runs)
     print(f"median of {len(runs)}: {wall:.1f} s for {args.frames} frames, {per:.3f} ms per step-iteration "
-          f"(reference on this machine: 74 ms -> {74 / per:.0f}x); peak RSS "
+          f"(against the reference's 74 ms, measured on the Xeon of 2026-12-15: {74 / per:.0f}x; compare "
+          f"machines with the in-run baseline below); peak RSS "
           f"{statistics.median(r['peak_rss_mb'] for r in runs):.0f} MB")
     print(f"baseline in the same run: textbook update with explicit S^-1: "
           f"{runs[0]['reference_update_ms_per_step']:.2f} ms per step (update only)")

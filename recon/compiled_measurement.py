@@ -136,6 +136,16 @@ def _kernels():
     return compiled_kernels
 
 
+def limit_kernel_threads(threads: int) -> None:
+    """Let the compiled kernels' batched drivers use at most ``threads`` threads (no-op
+    without numba); selects the kernels' threading layer first, as their first use would."""
+    if _kernels() is None:
+        return
+    import numba
+
+    numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
+
+
 class CompiledMeasurement:
     """``h`` at some native-layout entries, compiled (see the module docstring).
 

@@ -20,7 +20,8 @@ Variants (acm-model.md section 6):
 Recordings are processed in segments (``segment_frames`` each, overlapping by
 ``overlap_frames`` on both sides; each segment keeps the frames it owns, away from its
 edges), so memory stays bounded and a segment that fails is reported without losing the
-others. The temporal variants learn their noise per segment.
+others. The temporal variants learn their noise per segment. Segments are independent, so
+``workers > 1`` reconstructs several at a time in worker processes (:mod:`recon.segment_workers`).
 
 Uncertainty: the per-joint and per-angle standard deviations of the smoothing posterior are
 computed with the 2n cubature points of ``N(m^s_t, P^s_t)`` pushed through forward
@@ -89,6 +90,10 @@ class ReconstructionOptions:
         smooths the segment as one chain. Batching amortises the per-step cost.
     uncertainty_chunk
         Frames per batch when pushing sigma points through forward kinematics.
+    workers
+        Segments (and the skeletons of an ensemble) reconstructed side by side in this many
+        worker processes (:mod:`recon.segment_workers`); 1 runs them one after another in
+        this process. Results are the same up to round-off; memory grows with ``workers``.
     final_pass
         The temporal variants' last smoothing pass with EM's parameters:
         ``"linearised"`` (default) linearises the measurement about the unscented pass's
@@ -107,6 +112,7 @@ class ReconstructionOptions:
     chain_overlap: int = 30
     uncertainty_chunk: int = 250
     final_pass: FinalPass = "linearised"
+    workers: int = 1
 
     def __post_init__(self) -> None:
         if self.final_pass not in FINAL_PASSES:
@@ -115,6 +121,8 @@ class ReconstructionOptions:
             raise ValueError(f"variant must be one of {', '.join(VARIANTS)}; got {self.variant!r}")
         if self.segment_frames < 2 or self.overlap_frames < 0:
             raise ValueError("segment_frames must be >= 2 and overlap_frames >= 0")
+        if self.workers < 1:
+            raise ValueError(f"workers must be >= 1; got {self.workers!r}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -419,6 +427,170 @@ def _surface_segment(problem: _SegmentProblem, owned: slice) -> dict:
             "reprojected_px": project(markers, problem.cameras).transpose(0, 2, 1, 3)}
 
 
+@dataclass(frozen=True, eq=False)
+class SegmentJob:
+    """One segment of a recording with one skeleton: everything :func:`reconstruct_segment`
+    needs (picklable, so that a worker process can run it).
+
+    Attributes
+    ----------
+    skeleton, cameras, options
+        As for :func:`reconstruct`.
+    uv, valid
+        (p, C, M, 2) px and (p, C, M) bool: the frames the segment processes (its own and
+        its overlaps), ``valid`` the confident detections.
+    group_lengths, marker_offsets
+        (G,) and (M, 3) mm: the skeleton's.
+    start, stop, processed_start
+        Positions into the whole recording: the frames the segment owns, and where its
+        processed frames begin.
+    label
+        The segment's frames as a user reads them (for error messages).
+    index
+        The segment's position in the plan of the recording.
+    member
+        Which skeleton of an ensemble (0: the main one).
+    """
+
+    skeleton: Skeleton
+    cameras: CameraSet
+    options: ReconstructionOptions
+    uv: np.ndarray
+    valid: np.ndarray
+    group_lengths: np.ndarray
+    marker_offsets: np.ndarray
+    start: int
+    stop: int
+    processed_start: int
+    label: str
+    index: int = 0
+    member: int = 0
+
+
+def reconstruct_segment(job: SegmentJob, progress: ReconstructionProgress | None = None) -> SegmentResult:
+    """Reconstruct one segment; a numerical failure or a segment without confident detections
+    gives a NaN segment with its ``error`` set (other exceptions propagate)."""
+    began = time.perf_counter()
+    options = job.options
+    owned = slice(job.start - job.processed_start, job.stop - job.processed_start)
+    try:
+        problem = _SegmentProblem(job.skeleton, job.cameras, job.uv, job.valid, job.group_lengths,
+                                  job.marker_offsets, options.variant)
+        if options.variant in TEMPORAL_VARIANTS:
+            parts = _temporal_segment(problem, owned, options, progress)
+        elif options.variant == "surface":
+            parts = _surface_segment(problem, owned)
+        else:
+            parts = _per_frame_segment(problem, owned, options)
+    except (LabError, torch.linalg.LinAlgError) as error:
+        n_state = PoseSpace.create(job.skeleton).n_state
+        d = 2 * len(job.cameras) * job.skeleton.n_markers
+        return _nan_segment(job.skeleton, len(job.cameras), n_state, job.start, job.stop, d,
+                            time.perf_counter() - began, f"frames {job.label}: {error}")
+    d = 2 * len(job.cameras) * job.skeleton.n_markers
+    defaults = {"noise": None, "observed_dimensions": np.zeros(d, dtype=bool), "log_likelihood": np.zeros(0),
+                "parameter_change": np.zeros(0), "iterations": 0, "converged": False}
+    defaults.update(parts)
+    return SegmentResult(start=job.start, stop=job.stop, wall_time_s=time.perf_counter() - began, **defaults)
+
+
+def iter_segment_groups(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarray, uv: np.ndarray,
+                        confidence: np.ndarray, group_lengths: np.ndarray, marker_offsets: np.ndarray, *,
+                        options: ReconstructionOptions = ReconstructionOptions(),
+                        progress: ReconstructionProgress | None = None) -> Iterator[list[SegmentResult]]:
+    """Reconstruct segment by segment with one or more skeletons (bounded memory).
+
+    Parameters
+    ----------
+    group_lengths, marker_offsets
+        (S, G) and (S, M, 3) mm: S >= 1 skeletons, the main one first.
+    Other parameters
+        As for :func:`reconstruct`. With ``options.workers > 1`` the (segment, skeleton)
+        jobs run in worker processes (:mod:`recon.segment_workers`) and ``progress`` sees the
+        ``"segment"`` stage only; otherwise it sees the main skeleton's stages as they are and
+        the others' as ``"skeleton s of S: <stage>"``.
+
+    Yields
+    ------
+    list of SegmentResult
+        Per segment in order, one result per skeleton still in use. A segment that fails
+        (numerically, or without confident detections) is a NaN result with its ``error``
+        set; the other segments are unaffected. An exception of another skeleton than the
+        main one is logged and that skeleton left out from there on; the main one's propagate.
+    """
+    frames = np.asarray(frames)
+    uv = np.asarray(uv, dtype=float)
+    confidence = np.asarray(confidence, dtype=float)
+    lengths, offsets = np.asarray(group_lengths, float), np.asarray(marker_offsets, float)
+    if lengths.ndim != 2 or offsets.ndim != 3 or len(lengths) != len(offsets) or len(lengths) < 1:
+        raise ValueError(f"expected (S, G) group lengths and (S, M, 3) marker offsets for S >= 1 skeletons; got "
+                         f"shapes {lengths.shape} and {offsets.shape}")
+    _check_inputs(skeleton, cameras, frames, uv, confidence)
+    valid = np.isfinite(uv).all(-1) & (confidence > options.confidence_threshold)
+    if not valid.any():
+        raise InputDataError(f"detections: no detection is finite and more confident than "
+                             f"{options.confidence_threshold:g} in the {len(frames)} frames asked for")
+    plan = plan_segments(len(frames), options.segment_frames, options.overlap_frames)
+    count = len(lengths)
+    in_use = list(range(count))
+    workers = min(options.workers, len(plan) * count)
+
+    def jobs() -> Iterator[SegmentJob]:
+        for index, (start, stop, p0, p1) in enumerate(plan):
+            for s in list(in_use):
+                yield SegmentJob(skeleton, cameras, options, uv[p0:p1], valid[p0:p1], lengths[s], offsets[s],
+                                 start, stop, p0, f"{frames[start]}-{frames[stop - 1]}", index, s)
+
+    def reporter(s: int) -> ReconstructionProgress | None:
+        if progress is None or s == 0:
+            return progress
+
+        def member(stage: str, done: int, total: int) -> None:
+            progress(f"skeleton {s + 1} of {count}: {stage}", done, total)
+        return member
+
+    def results() -> Iterator[tuple[SegmentJob, Callable[[], SegmentResult]]]:
+        if workers < 2:
+            for job in jobs():
+                if job.member == 0 and progress is not None:
+                    progress("segment", job.index, len(plan))
+                yield job, lambda job=job: reconstruct_segment(job, reporter(job.member))
+        else:
+            from recon.segment_workers import ordered_map
+
+            if progress is not None:
+                progress("segment", 0, len(plan))
+            for job, future in ordered_map(reconstruct_segment, jobs(), workers):
+                yield job, future.result
+
+    group: list[SegmentResult] = []
+    current = 0
+    for job, result in results():
+        if job.member not in in_use:           # left out after this job was submitted
+            continue
+        if job.index != current:
+            yield group
+            if workers > 1 and progress is not None:
+                progress("segment", job.index, len(plan))
+            group, current = [], job.index
+        try:
+            segment = result()
+        except Exception as error:
+            if job.member == 0:
+                raise
+            log.warning("ensemble skeleton %d of %d failed at frames %s and is left out from here on: %s",
+                        job.member + 1, count, job.label, error)
+            in_use.remove(job.member)
+            continue
+        if segment.error and job.member == 0:
+            log.error("segment %d of %d failed: %s", job.index + 1, len(plan), segment.error)
+        group.append(segment)
+    if group:
+        yield group
+    if progress is not None:
+        progress("segment", len(plan), len(plan))
+
+
 def iter_segments(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarray, uv: np.ndarray,
                   confidence: np.ndarray, group_lengths: np.ndarray, marker_offsets: np.ndarray, *,
                   options: ReconstructionOptions = ReconstructionOptions(),
@@ -428,42 +600,9 @@ def iter_segments(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarray, uv
     A segment that fails (a numerical failure, or no confident detection in it) is yielded
     with NaN arrays and its ``error`` set; the others are unaffected.
     """
-    frames = np.asarray(frames)
-    uv = np.asarray(uv, dtype=float)
-    confidence = np.asarray(confidence, dtype=float)
-    _check_inputs(skeleton, cameras, frames, uv, confidence)
-    valid = np.isfinite(uv).all(-1) & (confidence > options.confidence_threshold)
-    if not valid.any():
-        raise InputDataError(f"detections: no detection is finite and more confident than "
-                             f"{options.confidence_threshold:g} in the {len(frames)} frames asked for")
-    plan = plan_segments(len(frames), options.segment_frames, options.overlap_frames)
-    n_state = PoseSpace.create(skeleton).n_state
-    d = 2 * len(cameras) * skeleton.n_markers
-    for index, (start, stop, p0, p1) in enumerate(plan):
-        began = time.perf_counter()
-        owned = slice(start - p0, stop - p0)
-        if progress is not None:
-            progress("segment", index, len(plan))
-        try:
-            problem = _SegmentProblem(skeleton, cameras, uv[p0:p1], valid[p0:p1], group_lengths, marker_offsets,
-                                      options.variant)
-            if options.variant in TEMPORAL_VARIANTS:
-                parts = _temporal_segment(problem, owned, options, progress)
-            elif options.variant == "surface":
-                parts = _surface_segment(problem, owned)
-            else:
-                parts = _per_frame_segment(problem, owned, options)
-        except (LabError, torch.linalg.LinAlgError) as error:
-            message = f"frames {frames[start]}-{frames[stop - 1]}: {error}"
-            log.error("segment %d of %d failed: %s", index + 1, len(plan), message)
-            yield _nan_segment(skeleton, len(cameras), n_state, start, stop, d, time.perf_counter() - began, message)
-            continue
-        defaults = {"noise": None, "observed_dimensions": np.zeros(d, dtype=bool), "log_likelihood": np.zeros(0),
-                    "parameter_change": np.zeros(0), "iterations": 0, "converged": False}
-        defaults.update(parts)
-        yield SegmentResult(start=start, stop=stop, wall_time_s=time.perf_counter() - began, **defaults)
-    if progress is not None:
-        progress("segment", len(plan), len(plan))
+    for group in iter_segment_groups(skeleton, cameras, frames, uv, confidence, np.asarray(group_lengths)[None],
+                                     np.asarray(marker_offsets)[None], options=options, progress=progress):
+        yield group[0]
 
 
 def reconstruct(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarray, uv: np.ndarray,

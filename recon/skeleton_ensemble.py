@@ -30,7 +30,7 @@ from lab.errors import LabError, NumericalError
 from recon.camera import CameraSet
 from recon.learn import LearningOptions, Progress, learn_skeleton
 from recon.projection import project
-from recon.reconstruct import ReconstructionOptions, ReconstructionProgress, SegmentResult, iter_segments
+from recon.reconstruct import ReconstructionOptions, ReconstructionProgress, SegmentResult, iter_segment_groups
 from recon.skeleton import Skeleton
 
 log = logging.getLogger(__name__)
@@ -228,41 +228,16 @@ def iter_pooled_segments(skeleton: Skeleton, cameras: CameraSet, frames: np.ndar
     group_lengths, marker_offsets
         (S, G) and (S, M, 3) mm: the main skeleton first, then the ensemble's members.
     Other parameters
-        As for :func:`recon.reconstruct.iter_segments`; ``progress`` sees the main skeleton's
-        stages as they are and the others' EM stages as ``"skeleton s of S: EM"``.
+        As for :func:`recon.reconstruct.iter_segment_groups` (``options.workers`` runs the
+        segments and skeletons side by side in worker processes).
 
     Yields
     ------
     SegmentResult
         Pooled by :func:`pool_segments` (with ``S = 1`` exactly ``iter_segments``' own); only
-        ``S`` segments are held at a time. A member that raises is logged and left out of the
-        remaining segments; only the main skeleton's errors propagate.
+        the segments of the jobs in flight are held at a time. A member that raises is logged
+        and left out of the remaining segments; only the main skeleton's errors propagate.
     """
-    lengths, offsets = np.asarray(group_lengths, float), np.asarray(marker_offsets, float)
-    if lengths.ndim != 2 or offsets.ndim != 3 or len(lengths) != len(offsets) or len(lengths) < 1:
-        raise ValueError(f"expected (S, G) group lengths and (S, M, 3) marker offsets for S >= 1 skeletons; got "
-                         f"shapes {lengths.shape} and {offsets.shape}")
-    count = len(lengths)
-
-    def reporter(s: int) -> ReconstructionProgress | None:
-        if progress is None or s == 0:
-            return progress
-
-        def member(stage: str, done: int, total: int) -> None:
-            if stage != "segment":                  # the main skeleton's run reports the segments
-                progress(f"skeleton {s + 1} of {count}: {stage}", done, total)
-        return member
-
-    main, *others = [iter_segments(skeleton, cameras, frames, uv, confidence, lengths[s], offsets[s],
-                                   options=options, progress=reporter(s)) for s in range(count)]
-    members: dict[int, Iterator[SegmentResult]] = dict(enumerate(others, start=1))
-    for segment in main:
-        parts = [segment]
-        for s in list(members):
-            try:
-                parts.append(next(members[s]))
-            except Exception as error:     # a member's failure must not cost the main skeleton's result
-                log.warning("ensemble skeleton %d of %d failed at frames %d-%d and is left out from here on: %s",
-                            s + 1, count, frames[segment.start], frames[segment.stop - 1], error)
-                del members[s]
+    for parts in iter_segment_groups(skeleton, cameras, frames, uv, confidence, group_lengths, marker_offsets,
+                                     options=options, progress=progress):
         yield pool_segments(parts, cameras)

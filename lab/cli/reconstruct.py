@@ -67,6 +67,11 @@ def reconstruct(
     chain_frames: Annotated[int, typer.Option("--chain-frames", min=0,
                                               help="Smooth each segment as chains of this many frames side by "
                                                    "side, sharing the noise (faster; 0: one chain).")] = 0,
+    workers: Annotated[int, typer.Option("--workers", min=1,
+                                         help="Reconstruct segments (and ensemble skeletons) side by side in "
+                                              "this many processes: faster on a long recording and a machine "
+                                              "with cores to spare; memory grows with each worker. The results "
+                                              "are the same up to round-off.")] = 1,
     name: Annotated[str | None, typer.Option("--name", help="Reconstruction run to write (default: the "
                                                 "variant's name).")] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing run.")] = False,
@@ -87,7 +92,7 @@ def reconstruct(
     options = ReconstructionOptions(variant=variant.value, confidence_threshold=threshold,
                                     em=EMOptions(stop=stop_rule.value, max_iterations=max_iterations),
                                     segment_frames=segment_frames, chain_frames=chain_frames,
-                                    final_pass=final_pass.value)
+                                    final_pass=final_pass.value, workers=workers)
     err = consoles.stderr()
     with Progress(TextColumn("{task.description}"), BarColumn(bar_width=None), TimeElapsedColumn(), console=err,
                   transient=True) as bar:

@@ -362,7 +362,7 @@ def reconstruct_session(session_path: str | os.PathLike[str], *, detections_run:
                   "confidence_threshold": options.confidence_threshold, "stop_rule": options.em.stop,
                   "max_iterations": options.em.max_iterations, "segment_frames": options.segment_frames,
                   "overlap_frames": options.overlap_frames, "chain_frames": options.chain_frames,
-                  "chain_overlap": options.chain_overlap, "skeleton_members": members,
+                  "chain_overlap": options.chain_overlap, "skeleton_members": members, "workers": options.workers,
                   "final_pass": options.final_pass if temporal else PER_FRAME_NONE}
     log.info("reconstructing %d frames (%d to %d, step %d) of %s with the %s variant in %d segment(s)",
              len(inputs.frames), first, last, step, detections_path, options.variant, len(plan))

@@ -507,10 +507,14 @@ def test_board_recording_calibrates_the_rig(tmp_path: Path) -> None:
     rig_path.write_text(text)
     views, hold = 14, 50  # acq.rig_devices.sim_scenes defaults for --board: 14 views held 50 triggers
     calib = tmp_path / "calib.h5"
+    # the subject here is the calibration: a few frames lost while the 2-core machine stalls (seen
+    # once in `make test`: 17 of 700 on both cameras) must not fail it; other tests hold the losses
     assert run(["-q", "capture", "--rig", str(rig_path), "--board", "--duration", str(views * hold / 200),
-                "--out", str(calib), "--python-sim", "--no-disk-check", "--seed", "3"]) == 0
+                "--out", str(calib), "--python-sim", "--no-disk-check", "--seed", "3", "--allow-losses"]) == 0
     with Session.open(calib) as s:
         assert s.read_attrs("/acquisition")["purpose"] == "calibration"
+        stored = [s.read_array(f"/acquisition/cameras/{c}/trigger_index").data.size for c in ("cam0", "cam1")]
+    assert min(stored) >= 0.9 * views * hold
     session = tmp_path / "s.h5"
     Session.create(session, rig_toml=text).close()
     floor = [part for v in FLOOR_VIEWS for part in ("--floor-view", str(v))]

@@ -183,6 +183,19 @@ def test_range_step_and_segments(session: Path, capsys: pytest.CaptureFixture[st
     assert attrs["chain_frames"] == 8
 
 
+def test_segments_side_by_side_in_worker_processes(session: Path) -> None:
+    common = ["-q", "reconstruct", str(session), "--stop", "40", "--segment-frames", "20", "--max-iterations", "2"]
+    assert run(common + ["--name", "alone"]) == 0
+    assert run(common + ["--workers", "2", "--name", "side"]) == 0
+    with Session.open(session) as s:
+        alone, side = read_reconstruction(s, "alone"), read_reconstruction(s, "side")
+        record = s.provenance()[-1]
+    assert [(g.start_frame, g.stop_frame) for g in side.segments] == [(0, 20), (20, 40)]
+    assert np.abs(side.joints - alone.joints).max() < 1e-6
+    assert np.abs(side.joint_std - alone.joint_std).max() < 1e-6
+    assert record["parameters"]["workers"] == 2 and record["outputs"] == ["/reconstruction/side"]
+
+
 @pytest.mark.parametrize("variant", ["temporal", "joint-angle", "naive", "surface"])
 def test_the_ablations(session: Path, variant: str) -> None:
     assert run(["-q", "reconstruct", str(session), "--variant", variant, "--stop", "30",

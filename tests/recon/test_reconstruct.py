@@ -125,6 +125,29 @@ def test_segments_are_stitched_and_a_failed_segment_loses_nothing_else(simulated
     assert plan_segments(88, 40, 5) == [(0, 40, 0, 45), (40, 88, 35, 88)]     # a short tail joins
 
 
+def test_segments_in_worker_processes_match_one_process(simulated) -> None:
+    skeleton, cameras, det, truth = simulated
+    uv = det.uv.copy()
+    uv[:50] = np.nan                       # the first segment fails, in a worker too
+    settings = dict(variant="acm", segment_frames=40, overlap_frames=5, em=EMOptions(max_iterations=5))
+    serial = reconstruct(skeleton, cameras, det.frames, uv, det.confidence, truth["group_lengths"],
+                         truth["marker_offsets"], options=ReconstructionOptions(**settings))
+    calls: list[tuple[str, int, int]] = []
+    parallel = reconstruct(skeleton, cameras, det.frames, uv, det.confidence, truth["group_lengths"],
+                           truth["marker_offsets"], options=ReconstructionOptions(**settings, workers=2),
+                           progress=lambda *call: calls.append(call))
+    assert [(s.start, s.stop) for s in parallel.segments] == [(0, 40), (40, 80), (80, 100)]
+    assert parallel.segments[0].error is not None and "no confident detection" in parallel.segments[0].error
+    assert np.isnan(parallel.joints[:40]).all()
+    assert [s.iterations for s in parallel.segments] == [s.iterations for s in serial.segments]
+    # the same numbers up to round-off (the workers' kernels sum in other blocks)
+    assert np.abs(parallel.joints[40:] - serial.joints[40:]).max() < 1e-6
+    assert np.abs(parallel.joint_std[40:] - serial.joint_std[40:]).max() < 1e-6
+    assert calls == [("segment", 0, 3), ("segment", 1, 3), ("segment", 2, 3), ("segment", 3, 3)]
+    with pytest.raises(ValueError, match="workers"):
+        ReconstructionOptions(workers=0)
+
+
 def test_chains_smoothed_side_by_side_agree_with_one_chain(simulated, acm) -> None:
     _, _, _, truth = simulated
     chained = _run(simulated, "acm", chain_frames=40, chain_overlap=15)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 from pathlib import Path
 
@@ -100,33 +101,38 @@ def test_pool_segments_leaves_out_failed_members(simulated: Path) -> None:
 
 
 def test_a_member_that_raises_is_dropped_and_the_main_result_kept(monkeypatch, simulated: Path) -> None:
-    import recon.skeleton_ensemble as ensemble_module
+    import recon.reconstruct as reconstruct_module
 
+    skeleton = load_skeleton("acm-rodent")
     with Session.open(simulated) as s:
         cameras = CameraSet.create(list(read_calibration(s, "truth"))[:2])
+    uv = np.zeros((8, 2, skeleton.n_markers, 2))
+    confidence = np.ones((8, 2, skeleton.n_markers))
     calls: list[tuple[str, int, int]] = []
+    jobs: list[tuple[int, int]] = []
 
-    def fake_iter_segments(skeleton, cameras, frames, uv, confidence, lengths, offsets, *, options, progress):
-        for index, (a, b) in enumerate([(0, 4), (4, 8)]):
-            if progress is not None:
-                progress("segment", index, 2)
-                progress("EM", 1, 100)
-            if lengths[0] == 3.0 and index == 1:
-                raise RuntimeError("member 3 broke")
-            yield _segment(a, b, float(lengths[0]))
+    def fake_reconstruct_segment(job, progress=None):
+        jobs.append((job.index, job.member))
+        if progress is not None:
+            progress("EM", 1, 100)
+        if job.member == 2 and job.index == 1:
+            raise RuntimeError("member 3 broke")
+        return _segment(job.start, job.stop, float(job.group_lengths[0]))
 
-    monkeypatch.setattr(ensemble_module, "iter_segments", fake_iter_segments)
+    monkeypatch.setattr(reconstruct_module, "reconstruct_segment", fake_reconstruct_segment)
     lengths = np.array([[1.0], [2.0], [3.0]])
-    out = list(iter_pooled_segments(None, cameras, np.arange(8), None, None, lengths, np.zeros((3, 1, 3)),
-                                    progress=lambda *call: calls.append(call)))
+    options = ReconstructionOptions(segment_frames=4, overlap_frames=0)
+    out = list(iter_pooled_segments(skeleton, cameras, np.arange(8), uv, confidence, lengths, np.zeros((3, 1, 3)),
+                                    options=options, progress=lambda *call: calls.append(call)))
     assert [p.skeletons for p in out] == [3, 2]
     assert out[0].joints == pytest.approx(np.full((4, 2, 3), 2.0))     # mean of 1, 2, 3
     assert out[1].joints == pytest.approx(np.full((4, 2, 3), 1.5))     # mean of 1, 2
-    # the main skeleton's stages as they are, the others' EM as "skeleton s of S: EM", no member segments
-    assert ("segment", 0, 2) in calls and ("EM", 1, 100) in calls and ("skeleton 2 of 3: EM", 1, 100) in calls
-    assert sum(c[0] == "segment" for c in calls) == 2
+    assert jobs == [(0, 0), (0, 1), (0, 2), (1, 0), (1, 1), (1, 2)]
+    # the main skeleton's stages as they are, the others' as "skeleton s of S: EM", segments once each
+    assert ("EM", 1, 100) in calls and ("skeleton 2 of 3: EM", 1, 100) in calls
+    assert [c for c in calls if c[0] == "segment"] == [("segment", 0, 2), ("segment", 1, 2), ("segment", 2, 2)]
     with pytest.raises(ValueError, match="skeletons"):
-        next(iter_pooled_segments(None, cameras, np.arange(8), None, None, np.ones(3), np.zeros((3, 1, 3))))
+        next(iter_pooled_segments(skeleton, cameras, np.arange(8), uv, confidence, np.ones(3), np.zeros((3, 1, 3))))
 
 
 @pytest.fixture(scope="module")
@@ -166,6 +172,13 @@ def test_pooled_segments_are_the_mixture_of_the_members_reconstructions(simulate
     # the latent state and the learned noise stay the main skeleton's
     assert np.concatenate([p.state_mean for p in pooled]) == pytest.approx(alone[0].state_mean, abs=1e-12)
     assert pooled[0].noise is not None and pooled[0].iterations == alone[0].segments[0].iterations
+    # the same jobs in two worker processes: the same pooled numbers up to round-off
+    side_by_side = list(iter_pooled_segments(skeleton, cameras, frames, uv, conf, lengths[None] * scales[:, None],
+                                             np.stack([offsets] * 3),
+                                             options=dataclasses.replace(options, workers=2)))
+    assert [(p.start, p.stop, p.skeletons) for p in side_by_side] == [(0, 20, 3), (20, 40, 3)]
+    assert np.abs(np.concatenate([p.joints for p in side_by_side]) - joints).max() < 1e-6
+    assert np.abs(np.concatenate([p.joint_std for p in side_by_side]) - joint_std).max() < 1e-6
     # one skeleton: exactly the plain reconstruction
     single = list(iter_pooled_segments(skeleton, cameras, frames, uv, conf, lengths[None], offsets[None],
                                        options=options))
