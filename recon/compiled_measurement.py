@@ -137,8 +137,14 @@ def _kernels():
 
 
 def limit_kernel_threads(threads: int) -> None:
-    """Let the compiled kernels' batched drivers use at most ``threads`` threads (no-op
-    without numba); selects the kernels' threading layer first, as their first use would."""
+    """Let the compiled kernels' batched drivers use at most ``threads`` threads.
+
+    Parameters
+    ----------
+    threads
+        The limit (at least 1, at most numba's thread count). Selects the kernels'
+        threading layer first, as their first use would; a no-op without numba.
+    """
     if _kernels() is None:
         return
     import numba

@@ -37,6 +37,7 @@ import logging
 import math
 import time
 from collections.abc import Callable, Iterator
+from contextlib import closing
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -93,7 +94,10 @@ class ReconstructionOptions:
     workers
         Segments (and the skeletons of an ensemble) reconstructed side by side in this many
         worker processes (:mod:`recon.segment_workers`); 1 runs them one after another in
-        this process. Results are the same up to round-off; memory grows with ``workers``.
+        this process. Results are the same up to round-off; each worker holds its own
+        libraries and segment (about 1.5-2 GB for 5,000-frame segments); progress then
+        reports the segments only. The workers are spawned: a script using them needs an
+        ``if __name__ == "__main__":`` guard.
     final_pass
         The temporal variants' last smoothing pass with EM's parameters:
         ``"linearised"`` (default) linearises the measurement about the unscented pass's
@@ -468,8 +472,22 @@ class SegmentJob:
 
 
 def reconstruct_segment(job: SegmentJob, progress: ReconstructionProgress | None = None) -> SegmentResult:
-    """Reconstruct one segment; a numerical failure or a segment without confident detections
-    gives a NaN segment with its ``error`` set (other exceptions propagate)."""
+    """Reconstruct one segment with one skeleton.
+
+    Parameters
+    ----------
+    job
+        The segment, its data and the skeleton.
+    progress
+        Called as ``progress(stage, done, total)`` for EM's iterations and the final pass.
+
+    Returns
+    -------
+    SegmentResult
+        The frames the segment owns; after a numerical failure, or without a confident
+        detection in the segment, NaN arrays with ``error`` saying why (other exceptions
+        propagate).
+    """
     began = time.perf_counter()
     options = job.options
     owned = slice(job.start - job.processed_start, job.stop - job.processed_start)
@@ -537,7 +555,9 @@ def iter_segment_groups(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarr
 
     def jobs() -> Iterator[SegmentJob]:
         for index, (start, stop, p0, p1) in enumerate(plan):
-            for s in list(in_use):
+            for s in range(count):
+                if s not in in_use:             # left out after an exception
+                    continue
                 yield SegmentJob(skeleton, cameras, options, uv[p0:p1], valid[p0:p1], lengths[s], offsets[s],
                                  start, stop, p0, f"{frames[start]}-{frames[stop - 1]}", index, s)
 
@@ -550,41 +570,41 @@ def iter_segment_groups(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarr
         return member
 
     def results() -> Iterator[tuple[SegmentJob, Callable[[], SegmentResult]]]:
-        if workers < 2:
+        if workers < 2:                        # computed when the caller asks for the result
             for job in jobs():
-                if job.member == 0 and progress is not None:
-                    progress("segment", job.index, len(plan))
                 yield job, lambda job=job: reconstruct_segment(job, reporter(job.member))
         else:
             from recon.segment_workers import ordered_map
 
-            if progress is not None:
-                progress("segment", 0, len(plan))
-            for job, future in ordered_map(reconstruct_segment, jobs(), workers):
-                yield job, future.result
+            with closing(ordered_map(reconstruct_segment, jobs(), workers)) as done:
+                for job, future in done:
+                    yield job, future.result
 
+    if progress is not None:
+        progress("segment", 0, len(plan))
     group: list[SegmentResult] = []
     current = 0
-    for job, result in results():
-        if job.member not in in_use:           # left out after this job was submitted
-            continue
-        if job.index != current:
-            yield group
-            if workers > 1 and progress is not None:
-                progress("segment", job.index, len(plan))
-            group, current = [], job.index
-        try:
-            segment = result()
-        except Exception as error:
-            if job.member == 0:
-                raise
-            log.warning("ensemble skeleton %d of %d failed at frames %s and is left out from here on: %s",
-                        job.member + 1, count, job.label, error)
-            in_use.remove(job.member)
-            continue
-        if segment.error and job.member == 0:
-            log.error("segment %d of %d failed: %s", job.index + 1, len(plan), segment.error)
-        group.append(segment)
+    with closing(results()) as stream:         # ends the workers if the caller stops early
+        for job, result in stream:
+            if job.member not in in_use:       # left out after this job was submitted
+                continue
+            if job.index != current:
+                yield group                    # the previous segment, before this one is computed
+                group, current = [], job.index
+                if progress is not None:
+                    progress("segment", job.index, len(plan))
+            try:
+                segment = result()
+            except Exception as error:
+                if job.member == 0:
+                    raise
+                log.warning("ensemble skeleton %d of %d failed at frames %s and is left out from here on: %s",
+                            job.member + 1, count, job.label, error)
+                in_use.remove(job.member)
+                continue
+            if segment.error and job.member == 0:
+                log.error("segment %d of %d failed: %s", job.index + 1, len(plan), segment.error)
+            group.append(segment)
     if group:
         yield group
     if progress is not None:

@@ -134,6 +134,19 @@ def test_a_member_that_raises_is_dropped_and_the_main_result_kept(monkeypatch, s
     with pytest.raises(ValueError, match="skeletons"):
         next(iter_pooled_segments(skeleton, cameras, np.arange(8), uv, confidence, np.ones(3), np.zeros((3, 1, 3))))
 
+    # the main skeleton's exception is not swallowed: the segments before it are kept, then it propagates
+    def main_breaks(job, progress=None):
+        if job.member == 0 and job.index == 1:
+            raise RuntimeError("main broke")
+        return _segment(job.start, job.stop, float(job.group_lengths[0]))
+
+    monkeypatch.setattr(reconstruct_module, "reconstruct_segment", main_breaks)
+    stream = iter_pooled_segments(skeleton, cameras, np.arange(8), uv, confidence, lengths, np.zeros((3, 1, 3)),
+                                  options=options)
+    assert next(stream).skeletons == 3
+    with pytest.raises(RuntimeError, match="main broke"):
+        next(stream)
+
 
 @pytest.fixture(scope="module")
 def simulated(tmp_path_factory: pytest.TempPathFactory) -> Path:
