@@ -137,9 +137,10 @@ def capture_session(rig: Rig, out: str | Path, options: CaptureOptions, *,
     rate = rig.sync.frame_rate_hz
     disk = None
     if options.check_disk:
-        # LZF / Blosc: the simulated images shrink 60-100x, real ones with sensor noise far less
+        # LZF / Blosc: the simulated images shrink 62x / 109x (benchmarks/RESULTS.md, capture), so
+        # 1/20 keeps a 3x margin; real ones with sensor noise shrink far less: no credit for them
         all_sim = all(c.backend == "sim" for c in rig.cameras)
-        ratio = 0.2 if compression is not None and all_sim else 1.0
+        ratio = 0.05 if compression is not None and all_sim else 1.0
         need_gb = rig.data_rate_bytes_per_s() * options.duration_s * ratio / 1e9 + rig.storage.min_free_gb
         disk = check_disk(out.parent, rig.data_rate_bytes_per_s() * ratio / 1e6, need_gb)
     _raise_if_stopped(stop)
