@@ -164,13 +164,11 @@ def ordered_map(function: Callable[[Job], Result], jobs: Iterable[Job], workers:
                 continue
             held.popleft()
             if isinstance(future.exception(), BrokenProcessPool):
-                raise LabError("a reconstruction worker process died (killed for lack of memory?); run with "
-                               "fewer --workers or a smaller --segment-frames")
+                raise LabError(_WORKER_DIED)
             yield job, future
         finished = True
     except BrokenProcessPool:
-        raise LabError("a reconstruction worker process died (killed for lack of memory?); run with fewer "
-                       "--workers or a smaller --segment-frames") from None
+        raise LabError(_WORKER_DIED) from None
     finally:
         try:
             if finished:
@@ -183,3 +181,5 @@ def ordered_map(function: Callable[[Job], Result], jobs: Iterable[Job], workers:
 
 
 _END = object()
+_WORKER_DIED = ("a reconstruction worker process died (killed for lack of memory?); run with fewer --workers "
+                "or a smaller --segment-frames")
