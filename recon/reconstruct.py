@@ -491,6 +491,7 @@ def reconstruct_segment(job: SegmentJob, progress: ReconstructionProgress | None
     began = time.perf_counter()
     options = job.options
     owned = slice(job.start - job.processed_start, job.stop - job.processed_start)
+    d = 2 * len(job.cameras) * job.skeleton.n_markers
     try:
         problem = _SegmentProblem(job.skeleton, job.cameras, job.uv, job.valid, job.group_lengths,
                                   job.marker_offsets, options.variant)
@@ -502,10 +503,8 @@ def reconstruct_segment(job: SegmentJob, progress: ReconstructionProgress | None
             parts = _per_frame_segment(problem, owned, options)
     except (LabError, torch.linalg.LinAlgError) as error:
         n_state = PoseSpace.create(job.skeleton).n_state
-        d = 2 * len(job.cameras) * job.skeleton.n_markers
         return _nan_segment(job.skeleton, len(job.cameras), n_state, job.start, job.stop, d,
                             time.perf_counter() - began, f"frames {job.label}: {error}")
-    d = 2 * len(job.cameras) * job.skeleton.n_markers
     defaults = {"noise": None, "observed_dimensions": np.zeros(d, dtype=bool), "log_likelihood": np.zeros(0),
                 "parameter_change": np.zeros(0), "iterations": 0, "converged": False}
     defaults.update(parts)

@@ -71,13 +71,10 @@ def _initialise_worker(numba_threads: int, log_queue, log_level: int) -> None:
     root = logging.getLogger()
     root.handlers[:] = [QueueHandler(log_queue)]
     root.setLevel(log_level)
-    import torch
-    from threadpoolctl import threadpool_limits
-
     from recon.compiled_measurement import limit_kernel_threads
+    from recon.threads import limit_process_to_one_thread
 
-    torch.set_num_threads(1)
-    threadpool_limits(limits=1, user_api="blas")
+    limit_process_to_one_thread()
     limit_kernel_threads(numba_threads)
 
 
