@@ -19,9 +19,17 @@ fingers (the markers that only cam2 sees once cam1 is gone) and the member's met
 It shows whether the pooled tail comes from members that each place the one-camera hand better
 or from averaging members that disagree.
 
+``cameras``: every camera left out in turn, 81600-82400 and 114800-115700 at dt = 5 and dt = 1,
+for the run's skeleton, each bootstrap member alone and the members pooled (mean reprojection),
+and for skeletons learned with the front paw's marker held within ``--paw-depths-mm`` of the
+wrist (acm-model.md lets it lie anywhere ventral of it). It shows how much one left-out figure
+depends on which of several equally good skeletons is used. The labelled frames' wrist posture
+(metacarpal flexion, the share of frames on its +35 degree limit) is printed for each skeleton.
+
 Run:  .venv/bin/python benchmarks/bench_skeleton_ensemble.py simulated [--seeds 3] [--members 4]
       .venv/bin/python benchmarks/bench_skeleton_ensemble.py real [--members 4] [--phases]
       .venv/bin/python benchmarks/bench_skeleton_ensemble.py members [--members 8]
+      .venv/bin/python benchmarks/bench_skeleton_ensemble.py cameras [--members 8] [--paw-depths-mm 0 2]
 """
 
 from __future__ import annotations
@@ -179,6 +187,93 @@ def members(args: argparse.Namespace) -> None:
           flush=True)
 
 
+def _paw_depth_definition(text: str, depth_mm: float) -> str:
+    """The skeleton definition with the left front paw marker's dorsal offset bounded to
+    [-depth_mm, 0] (the right one mirrors it)."""
+    head = 'name = "paw_front_L"'
+    start = text.index(head)
+    line = text.index("offset = ", start)
+    end = text.index("\n", line)
+    if text[line:end] != 'offset = [0, "<=0", 0]':
+        raise ValueError(f"unexpected paw_front_L offset line: {text[line:end]!r}")
+    bound = "0" if depth_mm == 0 else f"[{-float(depth_mm)}, 0]"
+    return text[:line] + f"offset = [0, {bound}, 0]" + text[end:]
+
+
+def _wrist_posture(session: Path, skeleton_run: str) -> dict:
+    """Metacarpal flexion (x) of the labelled frames' fitted poses, both sides, degrees."""
+    from lab.session import Session
+
+    with Session.open(session) as s:
+        base = s.run_path("skeleton", skeleton_run)
+        rotations = s.read_array(base + "/rotations").data
+        bones = [str(b) for b in s.read_array(base + "/bone_names").data]
+        markers = [str(m) for m in s.read_array(base + "/marker_names").data]
+        offsets = s.read_array(base + "/marker_offsets").data
+        errors = np.asarray(s.read_array(base + "/errors").data)
+    flexion = np.degrees(np.concatenate([rotations[:, bones.index(b), 0] for b in ("metacarpal_L", "metacarpal_R")]))
+    errors = errors[np.isfinite(errors)]
+    return {"skeleton": skeleton_run, "paw_front_offset_y_mm": round(float(offsets[markers.index("paw_front_L"), 1]), 2),
+            "wrist_flexion_median_deg": round(float(np.median(flexion)), 1),
+            "wrist_on_35deg_limit": round(float(np.mean(flexion > 34.9)), 2),
+            "label_fit_mean_median_rmse_px": [round(float(errors.mean()), 3), round(float(np.median(errors)), 3),
+                                              round(float(np.sqrt(np.mean(errors ** 2))), 3)]}
+
+
+def cameras(args: argparse.Namespace) -> None:
+    if not bench.DATA.exists():
+        print(f"skipped: {bench.DATA} not found")
+        return
+    from lab.session import Session
+    from lab.workflows.learning import learn_session_skeleton
+    from recon.reconstruct import reconstruct
+    from recon.session_io import read_learned_skeleton, read_skeleton_ensemble
+
+    cases = [("labels_dlc_081600_082400", 81600, 82400), ("labels_dlc_114800_115700", 114800, 115700)]
+    with tempfile.TemporaryDirectory() as tmp:
+        session = bench._real_session(Path(tmp))
+        learn_session_skeleton(session, name="ensemble", ensemble_members=args.members, ensemble_seed=0)
+        with Session.open(session) as s:
+            ensemble = read_skeleton_ensemble(s, "ensemble")
+            definition = read_learned_skeleton(s, "ensemble")[0]
+        variants = []
+        for depth in args.paw_depths_mm:
+            path = Path(tmp) / f"paw-{depth:g}.toml"
+            path.write_text(_paw_depth_definition(definition, depth))
+            name = f"paw-{depth:g}mm"
+            learn_session_skeleton(session, name=name, skeleton_override=str(path))
+            variants.append(name)
+        for run in ["ensemble"] + variants:
+            print(json.dumps(_wrist_posture(session, run)), flush=True)
+        for (run, start, stop), step in ((case, step) for case in cases for step in (5, 1)):
+            skeleton, cams, lengths, offsets, frames, uv, conf = bench.load_real(session, run, start, stop, step,
+                                                                                 "ensemble")
+            confident = np.isfinite(uv[..., 0]) & (conf > 0.9)
+            others = [bench.load_real(session, run, start, stop, step, name)[2:4] for name in variants]
+            for leave_out in range(len(cams)):
+                used = conf.copy()
+                used[:, leave_out] = 0.0
+                ok = confident[:, leave_out]
+
+                def left_out_error(uv_hat: np.ndarray) -> np.ndarray:
+                    return np.linalg.norm(uv_hat - uv, axis=-1)[:, leave_out][ok]
+
+                skeletons = [(lengths, offsets)] + [(ensemble.group_lengths[k], ensemble.marker_offsets[k])
+                                                    for k in range(ensemble.members)]
+                uv_hats = [reconstruct(skeleton, cams, frames, uv, used, g, o).reprojected_px for g, o in skeletons]
+                alone = [float(np.percentile(left_out_error(u), 95)) for u in uv_hats]
+                pooled = left_out_error(np.mean(uv_hats, axis=0))
+                row = {"first_frame": start, "step": step, "left_out": cams.names[leave_out],
+                       "run_skeleton_p95_px": round(alone[0], 2),
+                       "members_p95_px": [round(a, 2) for a in alone[1:]],
+                       "pooled_median_p95_px": [round(float(np.median(pooled)), 3),
+                                                round(float(np.percentile(pooled, 95)), 2)]}
+                for name, (g, o) in zip(variants, others):
+                    e = left_out_error(reconstruct(skeleton, cams, frames, uv, used, g, o).reprojected_px)
+                    row[f"{name}_p95_px"] = round(float(np.percentile(e, 95)), 2)
+                print(json.dumps(row), flush=True)
+
+
 def _without_camera(session: Path, run: str, camera: str) -> str:
     from detect.observations import MarkerDetections
     from detect.session_io import read_detections, write_detections
@@ -198,14 +293,16 @@ def _without_camera(session: Path, run: str, camera: str) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("mode", choices=("simulated", "real", "members"))
+    parser.add_argument("mode", choices=("simulated", "real", "members", "cameras"))
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--members", type=int, default=4)
     parser.add_argument("--frames", type=int, default=600)
     parser.add_argument("--phases", action="store_true",
                         help="real: only 81600-82400 at dt = 5, from each of its five first frames")
+    parser.add_argument("--paw-depths-mm", type=float, nargs="*", default=[0.0, 2.0],
+                        help="cameras: also learn skeletons with the front paw marker within this depth, mm")
     args = parser.parse_args()
-    {"simulated": simulated, "real": real, "members": members}[args.mode](args)
+    {"simulated": simulated, "real": real, "members": members, "cameras": cameras}[args.mode](args)
 
 
 if __name__ == "__main__":
