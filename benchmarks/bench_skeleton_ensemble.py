@@ -245,6 +245,7 @@ def cameras(args: argparse.Namespace) -> None:
             variants.append(name)
         for run in ["ensemble"] + variants:
             print(json.dumps(_wrist_posture(session, run)), flush=True)
+        member_skeletons = [(ensemble.group_lengths[k], ensemble.marker_offsets[k]) for k in range(ensemble.members)]
         for (run, start, stop), step in ((case, step) for case in cases for step in (5, 1)):
             skeleton, cams, lengths, offsets, frames, uv, conf = bench.load_real(session, run, start, stop, step,
                                                                                  "ensemble")
@@ -258,9 +259,8 @@ def cameras(args: argparse.Namespace) -> None:
                 def left_out_error(uv_hat: np.ndarray) -> np.ndarray:
                     return np.linalg.norm(uv_hat - uv, axis=-1)[:, leave_out][ok]
 
-                skeletons = [(lengths, offsets)] + [(ensemble.group_lengths[k], ensemble.marker_offsets[k])
-                                                    for k in range(ensemble.members)]
-                uv_hats = [reconstruct(skeleton, cams, frames, uv, used, g, o).reprojected_px for g, o in skeletons]
+                uv_hats = [reconstruct(skeleton, cams, frames, uv, used, g, o).reprojected_px
+                           for g, o in [(lengths, offsets)] + member_skeletons]
                 alone = [float(np.percentile(left_out_error(u), 95)) for u in uv_hats]
                 pooled = left_out_error(np.mean(uv_hats, axis=0))
                 row = {"first_frame": start, "step": step, "left_out": cams.names[leave_out],
