@@ -501,7 +501,8 @@ def test_board_recording_calibrates_the_rig(tmp_path: Path) -> None:
     from lab.workflows.simulation import cameras_from_rig
     from recon.session_io import read_calibration
 
-    text = rig_text(size=(640, 512), video="raw").replace("frame_rate_hz = 100.0", "frame_rate_hz = 200.0")
+    # Blosc: raw frames at 200 Hz are 131 MB/s, which a loaded 2-core machine did not always write in time
+    text = rig_text(size=(640, 512), video="blosc").replace("frame_rate_hz = 100.0", "frame_rate_hz = 200.0")
     text = text.replace("square_mm = 40", "square_mm = 80").replace("marker_mm = 30", "marker_mm = 60")
     rig_path = tmp_path / "rig.toml"
     rig_path.write_text(text)
