@@ -501,7 +501,6 @@ def test_board_recording_calibrates_the_rig(tmp_path: Path) -> None:
     from lab.workflows.simulation import cameras_from_rig
     from recon.session_io import read_calibration
 
-    # Blosc: raw frames at 200 Hz are 131 MB/s, which a loaded 2-core machine did not always write in time
     text = rig_text(size=(640, 512), video="blosc").replace("frame_rate_hz = 100.0", "frame_rate_hz = 200.0")
     text = text.replace("square_mm = 40", "square_mm = 80").replace("marker_mm = 30", "marker_mm = 60")
     rig_path = tmp_path / "rig.toml"
@@ -509,9 +508,15 @@ def test_board_recording_calibrates_the_rig(tmp_path: Path) -> None:
     views, hold = 14, 50  # acq.rig_devices.sim_scenes defaults for --board: 14 views held 50 triggers
     calib = tmp_path / "calib.h5"
     # the subject here is the calibration: a few frames lost while the 2-core machine stalls (seen
-    # once in `make test`: 17 of 700 on both cameras) must not fail it; other tests hold the losses
-    assert run(["-q", "capture", "--rig", str(rig_path), "--board", "--duration", str(views * hold / 200),
-                "--out", str(calib), "--python-sim", "--no-disk-check", "--seed", "3", "--allow-losses"]) == 0
+    # in `make test` with the capture inside the pytest process: 17 of 700 frames once, 186 with raw
+    # frames beside a benchmark, 76 with Blosc alone; 0-6 in five runs in its own process) must not
+    # fail it; other tests hold the losses. It runs in its own process, as a user runs it, so the
+    # capture's threads do not share the GIL and the garbage collector with the whole test session.
+    capture = subprocess.run([*LAB, "-q", "capture", "--rig", str(rig_path), "--board", "--duration",
+                              str(views * hold / 200), "--out", str(calib), "--python-sim", "--no-disk-check",
+                              "--seed", "3", "--allow-losses"], capture_output=True, text=True, cwd=ROOT,
+                             timeout=120)
+    assert capture.returncode == 0, capture.stdout + capture.stderr
     with Session.open(calib) as s:
         assert s.read_attrs("/acquisition")["purpose"] == "calibration"
         stored = [s.read_array(f"/acquisition/cameras/{c}/trigger_index").data.size for c in ("cam0", "cam1")]
