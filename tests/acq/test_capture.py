@@ -510,8 +510,9 @@ def test_board_recording_calibrates_the_rig(tmp_path: Path) -> None:
     # the subject here is the calibration: a few frames lost while the 2-core machine stalls (seen
     # in `make test` with the capture inside the pytest process: 17 of 700 frames once, 186 with raw
     # frames beside a benchmark, 76 with Blosc alone; 0-6 in five runs in its own process) must not
-    # fail it; other tests hold the losses. It runs in its own process, as a user runs it, so the
-    # capture's threads do not share the GIL and the garbage collector with the whole test session.
+    # fail it; other tests hold the losses. It runs in its own process, as a user runs it: inside
+    # pytest the capture's threads share the GIL and the garbage collector with the whole test
+    # session, the likely (not proven) cause of those stalls.
     capture = subprocess.run([*LAB, "-q", "capture", "--rig", str(rig_path), "--board", "--duration",
                               str(views * hold / 200), "--out", str(calib), "--python-sim", "--no-disk-check",
                               "--seed", "3", "--allow-losses"], capture_output=True, text=True, cwd=ROOT,
