@@ -243,6 +243,8 @@ def cameras(args: argparse.Namespace) -> None:
             name = f"paw-{depth:g}mm"
             learn_session_skeleton(session, name=name, skeleton_override=str(path))
             variants.append(name)
+        with Session.open(session) as s:            # (lengths, offsets) of each bounded skeleton
+            others = [read_learned_skeleton(s, name)[1:] for name in variants]
         for run in ["ensemble"] + variants:
             print(json.dumps(_wrist_posture(session, run)), flush=True)
         member_skeletons = [(ensemble.group_lengths[k], ensemble.marker_offsets[k]) for k in range(ensemble.members)]
@@ -250,7 +252,6 @@ def cameras(args: argparse.Namespace) -> None:
             skeleton, cams, lengths, offsets, frames, uv, conf = bench.load_real(session, run, start, stop, step,
                                                                                  "ensemble")
             confident = np.isfinite(uv[..., 0]) & (conf > 0.9)
-            others = [bench.load_real(session, run, start, stop, step, name)[2:4] for name in variants]
             for leave_out in range(len(cams)):
                 used = conf.copy()
                 used[:, leave_out] = 0.0
