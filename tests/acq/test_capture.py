@@ -501,27 +501,28 @@ def test_board_recording_calibrates_the_rig(tmp_path: Path) -> None:
     from lab.workflows.simulation import cameras_from_rig
     from recon.session_io import read_calibration
 
-    text = rig_text(size=(640, 512), video="blosc").replace("frame_rate_hz = 100.0", "frame_rate_hz = 200.0")
+    rate_hz = 100.0
+    text = rig_text(size=(640, 512), video="blosc", rate_hz=rate_hz)
     text = text.replace("square_mm = 40", "square_mm = 80").replace("marker_mm = 30", "marker_mm = 60")
     rig_path = tmp_path / "rig.toml"
     rig_path.write_text(text)
     views, hold = 14, 50  # acq.rig_devices.sim_scenes defaults for --board: 14 views held 50 triggers
     calib = tmp_path / "calib.h5"
-    # the subject here is the calibration: a few frames lost while the 2-core machine stalls (seen
-    # in `make test` with the capture inside the pytest process: 17 of 700 frames once, 186 with raw
-    # frames beside a benchmark, 76 with Blosc alone; 0-6 in five runs in its own process) must not
-    # fail it; other tests hold the losses. It runs in its own process, as a user runs it: inside
-    # pytest the capture's threads share the GIL and the garbage collector with the whole test
-    # session, the likely (not proven) cause of those stalls.
+    # the subject here is the calibration, not the writer's headroom. The board frames carry
+    # sensor noise (2 DN), so Blosc compresses them only 1.1x and costs ~2 ms per 640x512 frame on
+    # the 2-core machine (~500 frames/s written synchronously): at 200 Hz (400 frames/s) a CI run
+    # stored only 518 and 536 of 700, at 100 Hz the margin is 2.5x (700 of 700 in five runs, two of
+    # them beside a busy loop). A few frames lost in a stall still must not fail it; other tests
+    # hold the losses.
     capture = subprocess.run([*LAB, "-q", "capture", "--rig", str(rig_path), "--board", "--duration",
-                              str(views * hold / 200), "--out", str(calib), "--python-sim", "--no-disk-check",
+                              str(views * hold / rate_hz), "--out", str(calib), "--python-sim", "--no-disk-check",
                               "--seed", "3", "--allow-losses"], capture_output=True, text=True, cwd=ROOT,
                              timeout=120)
     assert capture.returncode == 0, capture.stdout + capture.stderr
     with Session.open(calib) as s:
         assert s.read_attrs("/acquisition")["purpose"] == "calibration"
         stored = [s.read_array(f"/acquisition/cameras/{c}/trigger_index").data.size for c in ("cam0", "cam1")]
-    assert min(stored) >= 0.9 * views * hold
+    assert min(stored) >= 0.9 * views * hold, capture.stdout
     session = tmp_path / "s.h5"
     Session.create(session, rig_toml=text).close()
     floor = [part for v in FLOOR_VIEWS for part in ("--floor-view", str(v))]
