@@ -12,6 +12,7 @@ rendered frames, as fast as it goes, median of ``--repeats``.
 
     .venv/bin/python benchmarks/bench_capture.py capture --video lzf --duration 60 --repeats 3
     .venv/bin/python benchmarks/bench_capture.py writers --frames 400 --repeats 3
+    .venv/bin/python benchmarks/bench_capture.py writers --frames 400 --repeats 3 --scene board
 """
 
 from __future__ import annotations
@@ -80,15 +81,17 @@ def capture_once(video: str, duration: float, folder: Path, firmware_sim: bool) 
     return result
 
 
-def writers(frames: int, repeats: int, folder: Path) -> None:
+def writers(frames: int, repeats: int, folder: Path, scene_kind: str = "animal") -> None:
     from acq.frame_writer import FrameWriter
     from acq.rig_devices import sim_scenes
     from lab.rig import load_rig
     from lab.session import Session
 
-    scene = sim_scenes(load_rig(RIG), "animal", frames=frames)["cam0"]
+    # "animal": noise-free renders (they compress ~100x); "board": the ChArUco views of
+    # `lab capture --board`, with 2 DN sensor noise, a view every 10 frames
+    scene = sim_scenes(load_rig(RIG), scene_kind, frames=frames, board_hold_frames=10)["cam0"]
     images = [scene.render(k) for k in range(frames)]
-    print(f"FrameWriter, {frames} rendered 1280x1024 Mono8 frames, one camera, median of {repeats}")
+    print(f"FrameWriter, {frames} rendered 1280x1024 Mono8 frames ({scene_kind}), one camera, median of {repeats}")
     for label, compression, chunk in (("raw", None, None), ("raw-slab32", None, 32), ("lzf", "lzf", None),
                                      ("blosc", "blosc", None)):
         for threaded in (False, True):
@@ -121,11 +124,12 @@ def main() -> None:
     wr = sub.add_parser("writers")
     wr.add_argument("--frames", type=int, default=400)
     wr.add_argument("--repeats", type=int, default=3)
+    wr.add_argument("--scene", default="animal", choices=["animal", "board"])
     args = parser.parse_args()
     folder = Path(args.dir) if getattr(args, "dir", None) else Path(tempfile.mkdtemp(prefix="kinelab-bench-"))
     try:
         if args.what == "writers":
-            writers(args.frames, args.repeats, folder)
+            writers(args.frames, args.repeats, folder, args.scene)
             return
         print(f"capture: sim-4cam, 4 x 1280x1024 Mono8 at 100 Hz, video {args.video}, {args.duration:g} s, "
               f"{'Python twin' if args.python_sim else 'firmware simulator'}; {os.cpu_count()} CPUs")

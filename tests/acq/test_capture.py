@@ -509,11 +509,11 @@ def test_board_recording_calibrates_the_rig(tmp_path: Path) -> None:
     views, hold = 14, 50  # acq.rig_devices.sim_scenes defaults for --board: 14 views held 50 triggers
     calib = tmp_path / "calib.h5"
     # the subject here is the calibration, not the writer's headroom. The board frames carry
-    # sensor noise (2 DN), so Blosc compresses them only 1.1x and costs ~2 ms per 640x512 frame on
-    # the 2-core machine (~500 frames/s written synchronously): at 200 Hz (400 frames/s) a CI run
-    # stored only 518 and 536 of 700, at 100 Hz the margin is 2.5x (700 of 700 in five runs, two of
-    # them beside a busy loop). A few frames lost in a stall still must not fail it; other tests
-    # hold the losses.
+    # sensor noise (2 DN): Blosc compresses them 1.1x and writes ~400 such 1280x1024 frames/s on the
+    # 2-core machine (`bench_capture.py writers --scene board`; ~500/s of these 640x512 ones in an
+    # exploratory loop beside nothing else). At 200 Hz (400 frames/s) a CI run stored only 518 and
+    # 536 of 700; at 100 Hz 700 of 700 in five runs here, two of them beside a busy loop. A few
+    # frames lost in a stall still must not fail it; other tests hold the losses.
     capture = subprocess.run([*LAB, "-q", "capture", "--rig", str(rig_path), "--board", "--duration",
                               str(views * hold / rate_hz), "--out", str(calib), "--python-sim", "--no-disk-check",
                               "--seed", "3", "--allow-losses"], capture_output=True, text=True, cwd=ROOT,
