@@ -61,6 +61,7 @@ def simulated(args: argparse.Namespace) -> None:
     from recon.learn import learn_skeleton
     from recon.reconstruct import ReconstructionOptions, reconstruct
     from recon.skeleton import load_skeleton
+    from recon.detection_stretches import InMemoryDetections
     from recon.skeleton_ensemble import iter_pooled_segments, learn_skeleton_ensemble
 
     skeleton = load_skeleton("acm-rodent")
@@ -81,7 +82,8 @@ def simulated(args: argparse.Namespace) -> None:
         started = time.perf_counter()
         lengths = np.concatenate([main.group_lengths[None], ensemble.group_lengths])
         offsets = np.concatenate([main.marker_offsets[None], ensemble.marker_offsets])
-        pooled = list(iter_pooled_segments(skeleton, cameras, det.frames, det.uv, det.confidence, lengths, offsets,
+        detections = InMemoryDetections.create(det.uv, det.confidence)
+        pooled = list(iter_pooled_segments(skeleton, cameras, det.frames, detections, lengths, offsets,
                                            options=options))
         pooled_s = time.perf_counter() - started
         joints = np.concatenate([p.joints for p in pooled])

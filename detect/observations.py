@@ -41,7 +41,8 @@ def _check_uv(uv: np.ndarray, frames: np.ndarray, cameras: tuple[str, ...], mark
     return uv
 
 
-def _check_frames(frames: object, source: str) -> np.ndarray:
+def check_frames(frames: object, source: str) -> np.ndarray:
+    """(T,) int64 frame indices, checked: 1-D integers >= 0, strictly increasing."""
     frames = np.asarray(frames)
     if frames.ndim != 1 or not np.issubdtype(frames.dtype, np.integer):
         raise InputDataError(f"{source}: frame: expected a 1-D array of integer frame indices, got "
@@ -77,7 +78,7 @@ class MarkerLabels:
     def create(cls, frames: object, uv: object, camera_names: object, marker_names: object,
                source: str = "labels") -> MarkerLabels:
         """Validated constructor (``source`` names the origin in error messages)."""
-        frames_ = _check_frames(frames, source)
+        frames_ = check_frames(frames, source)
         cams = _names(camera_names, "camera names", source)
         marks = _names(marker_names, "marker names", source)
         uv_ = _check_uv(np.asarray(uv), frames_, cams, marks, source)
@@ -120,7 +121,7 @@ class MarkerDetections:
     def create(cls, frames: object, uv: object, confidence: object, camera_names: object,
                marker_names: object, model: str, source: str = "detections") -> MarkerDetections:
         """Validated constructor (``source`` names the origin in error messages)."""
-        frames_ = _check_frames(frames, source)
+        frames_ = check_frames(frames, source)
         cams = _names(camera_names, "camera names", source)
         marks = _names(marker_names, "marker names", source)
         uv_ = _check_uv(np.asarray(uv), frames_, cams, marks, source)

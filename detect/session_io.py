@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from detect.observations import MarkerDetections, MarkerLabels
+from detect.observations import MarkerDetections, MarkerLabels, check_frames
 from lab.session import Session
 
 _PX_ATTRS = {"origin": "centre of the top-left pixel (OpenCV)"}
@@ -64,3 +64,25 @@ def read_detections(session: Session, name: str | None = None) -> MarkerDetectio
         session.read_array(f"{base}/confidence").data, session.read_array(f"{base}/camera_names").data,
         session.read_array(f"{base}/marker_names").data, str(session.read_attrs(base).get("model", "")),
         source=f"{session.path}:{base}")
+
+
+def read_detection_names(session: Session, name: str | None = None) -> tuple[np.ndarray, tuple[str, ...],
+                                                                             tuple[str, ...]]:
+    """(frames, camera names, marker names) of ``/detection/<name>``, its uv and confidence unread."""
+    base = session.run_path("detection", name)
+    return (check_frames(session.read_array(f"{base}/frame").data, f"{session.path}:{base}"),
+            tuple(str(c) for c in session.read_array(f"{base}/camera_names").data),
+            tuple(str(m) for m in session.read_array(f"{base}/marker_names").data))
+
+
+def read_detection_rows(session: Session, name: str, start: int, stop: int) -> MarkerDetections:
+    """Rows ``start <= i < stop`` (positions along the frame axis) of ``/detection/<name>``,
+    checked like :func:`read_detections`; the other rows are not read (long recordings)."""
+    base = session.run_path("detection", name)
+    frames = session.read_rows(f"{base}/frame", start, stop)
+    where = (f"frames {frames[0]} to {frames[-1]}" if len(frames) and np.issubdtype(frames.dtype, np.integer)
+             else f"rows {start} to {stop - 1}")
+    return MarkerDetections.create(
+        frames, session.read_rows(f"{base}/uv", start, stop), session.read_rows(f"{base}/confidence", start, stop),
+        session.read_array(f"{base}/camera_names").data, session.read_array(f"{base}/marker_names").data,
+        str(session.read_attrs(base).get("model", "")), source=f"{session.path}:{base} ({where})")

@@ -42,11 +42,13 @@ import numpy as np
 from lab import __version__
 from lab.axes import check_dims, check_units
 from lab.errors import (
+    InputDataError,
     MissingDataError,
     RigFileError,
     RunExistsError,
     SessionError,
 )
+from lab.hdf5_filters import require_filters
 from lab.provenance import (
     Step,
     append_record,
@@ -354,6 +356,27 @@ class Session:
             If the dataset lacks ``dims``/``units`` or they disagree with its shape.
         """
         return read_labeled(self._get(path), self._path)
+
+    def read_rows(self, path: str, start: int, stop: int) -> np.ndarray:
+        """Rows ``start <= i < stop`` of a numeric dataset's first axis, the rest left unread.
+
+        Raises
+        ------
+        MissingDataError
+            If nothing is stored there or it is a group.
+        InputDataError
+            If the dataset holds strings or has no axes.
+        DependencyError
+            If the dataset is compressed with a filter this installation cannot decode.
+        """
+        obj = self._get(path)
+        if isinstance(obj, h5py.Group):
+            raise MissingDataError(f"'{obj.name}' in '{self._path}' is a group, not a dataset")
+        if obj.ndim == 0 or h5py.check_string_dtype(obj.dtype):
+            raise InputDataError(f"'{obj.name}' in '{self._path}': expected a numeric array to read rows of; "
+                                 f"found {obj.dtype} of shape {obj.shape}")
+        require_filters(obj, str(self._path))
+        return np.asarray(obj[int(start):int(stop)])
 
     def read_attrs(self, path: str = "/") -> dict[str, Any]:
         """All attributes of the group or dataset at ``path`` as Python values.

@@ -46,6 +46,7 @@ import torch
 
 from lab.errors import InputDataError, LabError
 from recon.camera import CameraSet
+from recon.detection_stretches import DetectionStretches, InMemoryDetections, count_confident
 from recon.em import EMOptions, expectation_maximisation
 from recon.latent import PoseSpace
 from recon.measurement import MarkerObservationModel
@@ -245,12 +246,12 @@ def plan_segments(n_frames: int, segment_frames: int, overlap_frames: int) -> li
     return plan
 
 
-def _check_inputs(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarray, uv: np.ndarray,
-                  confidence: np.ndarray) -> None:
+def _check_inputs(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarray, detections: DetectionStretches
+                  ) -> None:
     shape = (len(frames), len(cameras), skeleton.n_markers)
-    if uv.shape != shape + (2,) or confidence.shape != shape:
+    if tuple(detections.shape) != shape:
         raise InputDataError(f"detections: expected uv {shape + (2,)} and confidence {shape} (frame, camera, "
-                             f"marker); got {uv.shape} and {confidence.shape}")
+                             f"marker); got (frame, camera, marker) = {tuple(detections.shape)}")
     if len(cameras) < 2:
         raise InputDataError(f"detections: reconstruction needs at least two cameras; got {len(cameras)}")
     if len(frames) < 2:
@@ -511,14 +512,18 @@ def reconstruct_segment(job: SegmentJob, progress: ReconstructionProgress | None
     return SegmentResult(start=job.start, stop=job.stop, wall_time_s=time.perf_counter() - began, **defaults)
 
 
-def iter_segment_groups(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarray, uv: np.ndarray,
-                        confidence: np.ndarray, group_lengths: np.ndarray, marker_offsets: np.ndarray, *,
+def iter_segment_groups(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarray,
+                        detections: DetectionStretches, group_lengths: np.ndarray, marker_offsets: np.ndarray, *,
                         options: ReconstructionOptions = ReconstructionOptions(),
                         progress: ReconstructionProgress | None = None) -> Iterator[list[SegmentResult]]:
     """Reconstruct segment by segment with one or more skeletons (bounded memory).
 
     Parameters
     ----------
+    detections
+        (T, C, M) detections of ``frames``, read a segment at a time (and once beforehand, a
+        stretch at a time, to check that some are confident): :class:`InMemoryDetections`
+        for arrays, or a reader of a file (:mod:`recon.detection_stretches`).
     group_lengths, marker_offsets
         (S, G) and (S, M, 3) mm: S >= 1 skeletons, the main one first.
     Other parameters
@@ -536,15 +541,12 @@ def iter_segment_groups(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarr
         main one is logged and that skeleton left out from there on; the main one's propagate.
     """
     frames = np.asarray(frames)
-    uv = np.asarray(uv, dtype=float)
-    confidence = np.asarray(confidence, dtype=float)
     lengths, offsets = np.asarray(group_lengths, float), np.asarray(marker_offsets, float)
     if lengths.ndim != 2 or offsets.ndim != 3 or len(lengths) != len(offsets) or len(lengths) < 1:
         raise ValueError(f"expected (S, G) group lengths and (S, M, 3) marker offsets for S >= 1 skeletons; got "
                          f"shapes {lengths.shape} and {offsets.shape}")
-    _check_inputs(skeleton, cameras, frames, uv, confidence)
-    valid = np.isfinite(uv).all(-1) & (confidence > options.confidence_threshold)
-    if not valid.any():
+    _check_inputs(skeleton, cameras, frames, detections)
+    if count_confident(detections, options.confidence_threshold)[1] == 0:
         raise InputDataError(f"detections: no detection is finite and more confident than "
                              f"{options.confidence_threshold:g} in the {len(frames)} frames asked for")
     plan = plan_segments(len(frames), options.segment_frames, options.overlap_frames)
@@ -554,10 +556,13 @@ def iter_segment_groups(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarr
 
     def jobs() -> Iterator[SegmentJob]:
         for index, (start, stop, p0, p1) in enumerate(plan):
+            uv, confidence = detections.read(p0, p1)       # once per segment, for every skeleton
+            uv = np.asarray(uv, dtype=float)
+            valid = np.isfinite(uv).all(-1) & (np.asarray(confidence) > options.confidence_threshold)
             for s in range(count):
                 if s not in in_use:             # left out after an exception
                     continue
-                yield SegmentJob(skeleton, cameras, options, uv[p0:p1], valid[p0:p1], lengths[s], offsets[s],
+                yield SegmentJob(skeleton, cameras, options, uv, valid, lengths[s], offsets[s],
                                  start, stop, p0, f"{frames[start]}-{frames[stop - 1]}", index, s)
 
     def reporter(s: int) -> ReconstructionProgress | None:
@@ -619,7 +624,8 @@ def iter_segments(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarray, uv
     A segment that fails (a numerical failure, or no confident detection in it) is yielded
     with NaN arrays and its ``error`` set; the others are unaffected.
     """
-    for group in iter_segment_groups(skeleton, cameras, frames, uv, confidence, np.asarray(group_lengths)[None],
+    detections = InMemoryDetections.create(uv, confidence)
+    for group in iter_segment_groups(skeleton, cameras, frames, detections, np.asarray(group_lengths)[None],
                                      np.asarray(marker_offsets)[None], options=options, progress=progress):
         yield group[0]
 

@@ -28,6 +28,7 @@ import numpy as np
 
 from lab.errors import LabError, NumericalError
 from recon.camera import CameraSet
+from recon.detection_stretches import DetectionStretches
 from recon.learn import LearningOptions, Progress, learn_skeleton
 from recon.projection import project
 from recon.reconstruct import ReconstructionOptions, ReconstructionProgress, SegmentResult, iter_segment_groups
@@ -217,14 +218,17 @@ def pool_segments(parts: list[SegmentResult], cameras: CameraSet) -> SegmentResu
                                skeletons=len(good))
 
 
-def iter_pooled_segments(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarray, uv: np.ndarray,
-                         confidence: np.ndarray, group_lengths: np.ndarray, marker_offsets: np.ndarray, *,
+def iter_pooled_segments(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarray,
+                         detections: DetectionStretches, group_lengths: np.ndarray, marker_offsets: np.ndarray, *,
                          options: ReconstructionOptions = ReconstructionOptions(),
                          progress: ReconstructionProgress | None = None) -> Iterator[SegmentResult]:
     """:func:`recon.reconstruct.iter_segments` with several skeletons, pooled segment by segment.
 
     Parameters
     ----------
+    detections
+        :class:`recon.detection_stretches.DetectionStretches` (``InMemoryDetections.create(uv,
+        confidence)`` for arrays), read a segment at a time.
     group_lengths, marker_offsets
         (S, G) and (S, M, 3) mm: the main skeleton first, then the ensemble's members.
     Other parameters
@@ -238,6 +242,6 @@ def iter_pooled_segments(skeleton: Skeleton, cameras: CameraSet, frames: np.ndar
         the segments of the jobs in flight are held at a time. A member that raises is logged
         and left out of the remaining segments; only the main skeleton's errors propagate.
     """
-    for parts in iter_segment_groups(skeleton, cameras, frames, uv, confidence, group_lengths, marker_offsets,
+    for parts in iter_segment_groups(skeleton, cameras, frames, detections, group_lengths, marker_offsets,
                                      options=options, progress=progress):
         yield pool_segments(parts, cameras)

@@ -5,7 +5,9 @@ onto the calibration's cameras and the skeleton's markers by NAME (aliases inclu
 :func:`recon.reconstruct.iter_segments` over the frames asked for (pooled over the skeleton run's
 bootstrap ensemble when it has one: :mod:`recon.skeleton_ensemble`) and stores each segment as
 soon as it is done into ``/reconstruction/<name>`` (layout: :mod:`recon.reconstruction_io`),
-inside one provenance step.
+inside one provenance step. The detections are read a stretch of frames at a time (once to check
+them all before any work, then a segment at a time), so memory does not grow with the length
+of the recording beyond the frame indices and 4 bytes per confident detection for the summary.
 
 Everything a user can get wrong (missing runs, too few cameras, markers the skeleton does
 not know, frame ranges outside the run, no confident detection, a damaged calibration or
@@ -33,7 +35,7 @@ import numpy as np
 
 from lab.errors import InputDataError, MissingDataError, NumericalError, RunExistsError
 from lab.session import Session, check_run_name
-from lab.workflows.alignment import align_detections
+from lab.workflows.alignment import DetectionAlignment, plan_detection_alignment
 
 if TYPE_CHECKING:  # the stages import torch; the CLI imports this module lazily anyway
     from recon.camera import CameraSet
@@ -163,15 +165,41 @@ class PartialReconstructionError(NumericalError):
         self.outcome = outcome
 
 
+class _StoredDetections:
+    """A detections run's frames ``positions`` read from the session a stretch at a time, aligned
+    (:class:`recon.detection_stretches.DetectionStretches`)."""
+
+    def __init__(self, session: Session, run: str, positions: np.ndarray, alignment: DetectionAlignment) -> None:
+        self._session, self._run, self._positions, self._alignment = session, run, positions, alignment
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return len(self._positions), len(self._alignment.camera_columns), self._alignment.n_markers
+
+    def read(self, start: int, stop: int) -> tuple[np.ndarray, np.ndarray]:
+        from detect.session_io import read_detection_rows
+
+        rows = self._positions[start:stop]
+        if not len(rows):
+            c, m = self.shape[1:]
+            return np.zeros((0, c, m, 2)), np.zeros((0, c, m))
+        first = int(rows[0])
+        stretch = read_detection_rows(self._session, self._run, first, int(rows[-1]) + 1)
+        uv, confidence = self._alignment.apply(stretch.uv[rows - first], stretch.confidence[rows - first])
+        return uv, confidence
+
+
 @dataclass(frozen=True, eq=False)
 class _Inputs:
-    """The checked inputs of a reconstruction, in the skeleton's marker and the calibration's camera order."""
+    """The checked inputs of a reconstruction; the detections stay in the file (``positions``
+    along the run's frame axis), read a segment at a time through ``alignment``."""
 
     skeleton: Skeleton
     cameras: CameraSet
     frames: np.ndarray
-    uv: np.ndarray
-    confidence: np.ndarray
+    positions: np.ndarray
+    alignment: DetectionAlignment
+    detections_used: int
     group_lengths: np.ndarray
     marker_offsets: np.ndarray
     missing_markers: tuple[str, ...]
@@ -206,11 +234,13 @@ def _frame_positions(frames: np.ndarray, start: int | None, stop: int | None, st
 
 def _read_inputs(session: Session, path: Path, detections_path: str, skeleton_path: str, calibration_path: str,
                  start: int | None, stop: int | None, step: int, threshold: float, with_ensemble: bool) -> _Inputs:
-    from detect.session_io import read_detections
+    from detect.session_io import read_detection_names
+    from recon.detection_stretches import count_confident
     from recon.session_io import read_calibration, read_learned_skeleton, read_skeleton_ensemble
     from recon.skeleton import Skeleton
 
-    detections = read_detections(session, detections_path.rsplit("/", 1)[1])
+    run_name = detections_path.rsplit("/", 1)[1]
+    run_frames, camera_names, marker_names = read_detection_names(session, run_name)
     try:
         cameras = read_calibration(session, calibration_path.rsplit("/", 1)[1])
     except InputDataError as exc:
@@ -237,18 +267,17 @@ def _read_inputs(session: Session, path: Path, detections_path: str, skeleton_pa
                                  f"{np.shape(lengths)} and {np.shape(offsets)} like the run's own skeleton; found "
                                  f"{ensemble.group_lengths.shape[1:]} and {ensemble.marker_offsets.shape[1:]}")
     source = f"{path}:{detections_path}"
-    positions = _frame_positions(detections.frames, start, stop, step, source)
-    uv, confidence, used, missing = align_detections(detections, cameras, skeleton, source)
-    uv, confidence = uv[positions], confidence[positions]
-    frames = detections.frames[positions]
-    valid = np.isfinite(uv).all(-1) & (confidence > threshold)
-    if not valid.any():
-        finite = int(np.isfinite(uv[..., 0]).sum())
+    positions = _frame_positions(run_frames, start, stop, step, source)
+    alignment = plan_detection_alignment(camera_names, marker_names, cameras, skeleton, source)
+    frames = run_frames[positions]
+    # every stretch read and checked now, before any work (a bad value late in a long run fails here)
+    finite, confident = count_confident(_StoredDetections(session, run_name, positions, alignment), threshold)
+    if not confident:
         raise InputDataError(f"{source}: none of the {finite} finite detections of frames {frames[0]} to "
                              f"{frames[-1]} is more confident than {threshold:g} (--confidence); nothing to "
                              "reconstruct from")
-    return _Inputs(skeleton, used, frames, uv, confidence, np.asarray(lengths, float), np.asarray(offsets, float),
-                   missing, ensemble)
+    return _Inputs(skeleton, alignment.cameras_used, frames, positions, alignment, confident,
+                   np.asarray(lengths, float), np.asarray(offsets, float), alignment.missing_markers, ensemble)
 
 
 def _reprojection(reprojected: np.ndarray, uv: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray,
@@ -339,7 +368,6 @@ def reconstruct_session(session_path: str | os.PathLike[str], *, detections_run:
         inputs = _read_inputs(session, path, detections_path, skeleton_path, calibration_path, start, stop,
                               int(step), options.confidence_threshold, skeleton_ensemble)
     skeleton, cameras = inputs.skeleton, inputs.cameras
-    valid = np.isfinite(inputs.uv).all(-1) & (inputs.confidence > options.confidence_threshold)
     plan = plan_segments(len(inputs.frames), options.segment_frames, options.overlap_frames)
     space = PoseSpace.create(skeleton)
     shape = ReconstructionShape(inputs.frames, tuple((a, b) for a, b, _, _ in plan), space.n_state,
@@ -373,10 +401,14 @@ def reconstruct_session(session_path: str | os.PathLike[str], *, detections_run:
         with session.step("reconstruct", parameters) as record:
             with session.new_run("reconstruction", name, overwrite=overwrite) as run:
                 writer = ReconstructionWriter(run, shape)
-                for segment in iter_pooled_segments(skeleton, cameras, inputs.frames, inputs.uv, inputs.confidence,
-                                                    lengths, offsets, options=options, progress=progress):
-                    own = slice(segment.start, segment.stop)
-                    rms, count, used = _reprojection(segment.reprojected_px, inputs.uv[own], valid[own])
+                # read a segment at a time: memory does not grow with the recording's length
+                detections = _StoredDetections(session, detections_path.rsplit("/", 1)[1], inputs.positions,
+                                               inputs.alignment)
+                for segment in iter_pooled_segments(skeleton, cameras, inputs.frames, detections, lengths, offsets,
+                                                    options=options, progress=progress):
+                    uv, confidence = detections.read(segment.start, segment.stop)
+                    valid = np.isfinite(uv).all(-1) & (confidence > options.confidence_threshold)
+                    rms, count, used = _reprojection(segment.reprojected_px, uv, valid)
                     writer.write_segment(segment, rms, count)
                     errors.append(used)
                     summaries.append(SegmentSummary(int(inputs.frames[segment.start]),
@@ -414,7 +446,7 @@ def reconstruct_session(session_path: str | os.PathLike[str], *, detections_run:
                     else (float("nan"), float("nan")))
     outcome = ReconstructionOutcome(run.path, options.variant, METHODS[options.variant], inputs.frames, int(step),
                                     tuple(summaries), time.perf_counter() - began, reprojection,
-                                    int(valid.sum()), tuple(cameras.names), inputs.missing_markers, members)
+                                    inputs.detections_used, tuple(cameras.names), inputs.missing_markers, members)
     if failed:
         ranges = "; ".join(f"frames {s.start_frame}-{s.stop_frame - 1}: {s.error}" for s in failed)
         raise PartialReconstructionError(

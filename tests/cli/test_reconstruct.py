@@ -293,13 +293,16 @@ def _all_missing(frames, uv, confidence, cameras, markers):
     (["--detections", "blank", "--stop", "60"], lambda p: _write_detections(p, "blank", _all_missing), 5,
      ["/detection/blank", "none of the 0 finite detections of frames 0 to 59", "more confident than 0.9"]),
     (["--confidence", "1.0"], None, 5, ["/detection/sim", "more confident than 1 (--confidence)"]),
+    (["--detections", "late"], "late-bad-confidence", 5,
+     ["/detection/late (frames 110 to 119)", "confidence: expected finite values in [0, 1]"]),
     (["--calibration", "broken"], "broken-calibration", 5,
      ["/calibration/broken", "camera 'cam1'", "'camera_matrix' must be finite"]),
     (["--skeleton", "nope"], None, 4, ["has no skeleton run 'nope'", "truth"]),
 ], ids=["one-camera", "start-after-end", "stop-after-end", "empty-range", "one-frame", "other-markers",
-        "nan-offsets", "all-nan", "none-confident", "nan-calibration", "missing-run"])
+        "nan-offsets", "all-nan", "none-confident", "late-bad-confidence", "nan-calibration", "missing-run"])
 def test_bad_inputs_are_refused_before_anything_is_written(session: Path, capsys: pytest.CaptureFixture[str],
-                                                           arguments, prepare, code, fragments) -> None:
+                                                           monkeypatch: pytest.MonkeyPatch, arguments, prepare,
+                                                           code, fragments) -> None:
     if prepare == "other-markers":
         text = load_skeleton("acm-rodent").definition_toml.replace(
             'name = "ankle_R"\njoint = "ankle_R"\nmirror = "ankle_L"\naliases = ["spot_ankle_right"]',
@@ -311,6 +314,15 @@ def test_bad_inputs_are_refused_before_anything_is_written(session: Path, capsys
             offsets = s.read_array("/ground_truth/sim/marker_offsets").data.copy()
         offsets[3, 1] = np.nan
         _write_skeleton(session, "nan-offsets", load_skeleton("acm-rodent"), offsets=offsets)
+    elif prepare == "late-bad-confidence":      # the run is read a stretch at a time: the last one is bad
+        monkeypatch.setattr("recon.detection_stretches.SCAN_FRAMES", 10)
+        with Session.open(session, "r+") as s, s.new_run("detection", "late") as r:
+            for key in ("frame", "uv", "confidence", "camera_names", "marker_names"):
+                a = s.read_array(f"/detection/sim/{key}")
+                data = a.data.copy()
+                if key == "confidence":
+                    data[115, 1, 2] = 1.5
+                r.write_array(key, data, dims=a.dims, units=a.units)
     elif prepare == "broken-calibration":
         with Session.open(session, "r+") as s, s.new_run("calibration", "broken") as r:
             for key in ("camera_names", "K", "distortion", "rvec", "tvec", "image_size"):
@@ -412,3 +424,53 @@ def test_the_final_pass_is_selectable_recorded_and_the_linearised_one_is_closer(
     capsys.readouterr()
     assert run(["reconstruct", str(session), "--final-pass", "extended", "--name", "bad"]) == 2
     assert "Traceback" not in capsys.readouterr().err
+
+
+def test_the_detections_are_read_a_stretch_at_a_time(session: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A long run is never read whole: the check reads SCAN_FRAMES frames at a time, each segment
+    its own frames; the result equals the reconstruction of the whole run held in memory."""
+    import recon.detection_stretches as stretches
+    from lab.workflows.alignment import align_detections
+    from lab.workflows.reconstruction import reconstruct_session
+    from recon.em import EMOptions
+    from recon.reconstruct import ReconstructionOptions, reconstruct
+
+    monkeypatch.setattr(stretches, "SCAN_FRAMES", 25)
+    reads: list[tuple[str, int, int]] = []
+    whole: list[str] = []
+    read_rows, read_array = Session.read_rows, Session.read_array
+
+    def spy_rows(self, path, start, stop):
+        reads.append((path, start, stop))
+        return read_rows(self, path, start, stop)
+
+    def spy_array(self, path):
+        whole.append(path)
+        return read_array(self, path)
+
+    monkeypatch.setattr(Session, "read_rows", spy_rows)
+    monkeypatch.setattr(Session, "read_array", spy_array)
+    options = ReconstructionOptions(segment_frames=20, overlap_frames=5, em=EMOptions(max_iterations=2))
+    outcome = reconstruct_session(session, start=10, stop=110, step=2, name="stretches", options=options)
+    monkeypatch.undo()
+    assert not [p for p in whole if p.startswith("/detection/sim/") and p.rsplit("/", 1)[1] in ("uv", "confidence")]
+    spans = [stop - start for path, start, stop in reads if path == "/detection/sim/uv"]
+    # 50 frames every 2nd: the check in stretches of 25 (49 rows), segments of 20 + 2 x 5 (<= 59 rows)
+    assert spans and max(spans) <= 59 and min(spans) >= 1
+    with Session.open(session) as s:
+        stored = read_reconstruction(s, "stretches")
+        detections = read_detections(s, "sim")
+        cameras = read_calibration(s, "truth")
+        lengths = s.read_array("/skeleton/truth/group_lengths").data
+        offsets = s.read_array("/skeleton/truth/marker_offsets").data
+    skeleton = load_skeleton("acm-rodent")
+    uv, confidence, cameras, _ = align_detections(detections, cameras, skeleton, "sim")
+    pick = slice(10, 110, 2)
+    memory = reconstruct(skeleton, cameras, detections.frames[pick], uv[pick], confidence[pick], lengths, offsets,
+                         options=options)
+    np.testing.assert_array_equal(stored.frames, np.arange(10, 110, 2))
+    assert np.abs(stored.joints - memory.joints).max() < 1e-9
+    valid = np.isfinite(uv[pick]).all(-1) & (confidence[pick] > 0.9)
+    assert outcome.detections_used == int(valid.sum())
+    error = np.linalg.norm(memory.reprojected_px - uv[pick], axis=-1)[valid]
+    assert outcome.reprojection_px == pytest.approx((np.median(error), np.percentile(error, 95)), rel=1e-5)

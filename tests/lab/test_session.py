@@ -20,6 +20,7 @@ import pytest
 import lab
 import lab.session as session_module
 from lab.errors import (
+    InputDataError,
     MissingDataError,
     NotASessionError,
     RigFileError,
@@ -214,6 +215,25 @@ def test_write_read_array_round_trip_with_labels(tmp_path: Path) -> None:
     with h5py.File(path, "r") as f:  # stored as documented
         assert list(f["sync/x/y"].attrs["dims"]) == ["frame", "camera", "marker"]
         assert f["sync/x/y"].attrs["units"] == "mm"
+
+
+def test_read_rows_reads_a_stretch_of_the_first_axis(tmp_path: Path) -> None:
+    path = tmp_path / "s.h5"
+    data = np.arange(60, dtype=np.float32).reshape(10, 3, 2)
+    with Session.create(path) as s:
+        s.write_array("/sync/x", data, dims=("frame", "camera", "xy"), units="px")
+        s.write_array("/sync/names", ["a", "b"], dims=("camera",), units="1")
+    with Session.open(path) as s:
+        rows = s.read_rows("/sync/x", 3, 7)
+        np.testing.assert_array_equal(rows, data[3:7])
+        assert rows.dtype == np.float32
+        assert s.read_rows("/sync/x", 8, 20).shape == (2, 3, 2)       # clipped like a slice
+        with pytest.raises(MissingDataError, match="is a group"):
+            s.read_rows("/sync", 0, 1)
+        with pytest.raises(InputDataError, match="expected a numeric array"):
+            s.read_rows("/sync/names", 0, 1)
+        with pytest.raises(MissingDataError):
+            s.read_rows("/sync/nothing", 0, 1)
 
 
 def test_string_arrays_round_trip_as_utf8(tmp_path: Path) -> None:

@@ -15,6 +15,7 @@ from lab.cli.main import run
 from lab.session import Session
 from lab.workflows.alignment import align_detections
 from recon.camera import CameraSet
+from recon.detection_stretches import InMemoryDetections
 from recon.projection import project
 from recon.reconstruct import ReconstructionOptions, SegmentResult, reconstruct
 from recon.reconstruction_io import read_reconstruction
@@ -122,7 +123,8 @@ def test_a_member_that_raises_is_dropped_and_the_main_result_kept(monkeypatch, s
     monkeypatch.setattr(reconstruct_module, "reconstruct_segment", fake_reconstruct_segment)
     lengths = np.array([[1.0], [2.0], [3.0]])
     options = ReconstructionOptions(segment_frames=4, overlap_frames=0)
-    out = list(iter_pooled_segments(skeleton, cameras, np.arange(8), uv, confidence, lengths, np.zeros((3, 1, 3)),
+    detections = InMemoryDetections.create(uv, confidence)
+    out = list(iter_pooled_segments(skeleton, cameras, np.arange(8), detections, lengths, np.zeros((3, 1, 3)),
                                     options=options, progress=lambda *call: calls.append(call)))
     assert [p.skeletons for p in out] == [3, 2]
     assert out[0].joints == pytest.approx(np.full((4, 2, 3), 2.0))     # mean of 1, 2, 3
@@ -132,7 +134,7 @@ def test_a_member_that_raises_is_dropped_and_the_main_result_kept(monkeypatch, s
     assert ("EM", 1, 100) in calls and ("skeleton 2 of 3: EM", 1, 100) in calls
     assert [c for c in calls if c[0] == "segment"] == [("segment", 0, 2), ("segment", 1, 2), ("segment", 2, 2)]
     with pytest.raises(ValueError, match="skeletons"):
-        next(iter_pooled_segments(skeleton, cameras, np.arange(8), uv, confidence, np.ones(3), np.zeros((3, 1, 3))))
+        next(iter_pooled_segments(skeleton, cameras, np.arange(8), detections, np.ones(3), np.zeros((3, 1, 3))))
 
     # the main skeleton's exception is not swallowed: the segments before it are kept, then it propagates
     def main_breaks(job, progress=None):
@@ -141,7 +143,7 @@ def test_a_member_that_raises_is_dropped_and_the_main_result_kept(monkeypatch, s
         return _segment(job.start, job.stop, float(job.group_lengths[0]))
 
     monkeypatch.setattr(reconstruct_module, "reconstruct_segment", main_breaks)
-    stream = iter_pooled_segments(skeleton, cameras, np.arange(8), uv, confidence, lengths, np.zeros((3, 1, 3)),
+    stream = iter_pooled_segments(skeleton, cameras, np.arange(8), detections, lengths, np.zeros((3, 1, 3)),
                                   options=options)
     assert next(stream).skeletons == 3
     with pytest.raises(RuntimeError, match="main broke"):
@@ -167,7 +169,8 @@ def test_pooled_segments_are_the_mixture_of_the_members_reconstructions(simulate
     frames, uv, conf = det.frames[:40], uv[:40], conf[:40]
     scales = np.array([1.0, 1.04, 0.96])
     options = ReconstructionOptions(variant="acm", segment_frames=20, overlap_frames=5)
-    pooled = list(iter_pooled_segments(skeleton, cameras, frames, uv, conf, lengths[None] * scales[:, None],
+    detections = InMemoryDetections.create(uv, conf)
+    pooled = list(iter_pooled_segments(skeleton, cameras, frames, detections, lengths[None] * scales[:, None],
                                        np.stack([offsets] * 3), options=options))
     alone = [reconstruct(skeleton, cameras, frames, uv, conf, lengths * f, offsets, options=options) for f in scales]
     assert [(p.start, p.stop) for p in pooled] == [(0, 20), (20, 40)]
@@ -186,14 +189,14 @@ def test_pooled_segments_are_the_mixture_of_the_members_reconstructions(simulate
     assert np.concatenate([p.state_mean for p in pooled]) == pytest.approx(alone[0].state_mean, abs=1e-12)
     assert pooled[0].noise is not None and pooled[0].iterations == alone[0].segments[0].iterations
     # the same jobs in two worker processes: the same pooled numbers up to round-off
-    side_by_side = list(iter_pooled_segments(skeleton, cameras, frames, uv, conf, lengths[None] * scales[:, None],
+    side_by_side = list(iter_pooled_segments(skeleton, cameras, frames, detections, lengths[None] * scales[:, None],
                                              np.stack([offsets] * 3),
                                              options=dataclasses.replace(options, workers=2)))
     assert [(p.start, p.stop, p.skeletons) for p in side_by_side] == [(0, 20, 3), (20, 40, 3)]
     assert np.abs(np.concatenate([p.joints for p in side_by_side]) - joints).max() < 1e-6
     assert np.abs(np.concatenate([p.joint_std for p in side_by_side]) - joint_std).max() < 1e-6
     # one skeleton: exactly the plain reconstruction
-    single = list(iter_pooled_segments(skeleton, cameras, frames, uv, conf, lengths[None], offsets[None],
+    single = list(iter_pooled_segments(skeleton, cameras, frames, detections, lengths[None], offsets[None],
                                        options=options))
     assert np.array_equal(np.concatenate([p.joint_std for p in single]), alone[0].joint_std)
 
