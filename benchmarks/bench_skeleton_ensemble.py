@@ -58,10 +58,10 @@ def _coverage(skeleton, joints: np.ndarray, sd: np.ndarray, truth: np.ndarray) -
 def simulated(args: argparse.Namespace) -> None:
     from detect.session_io import read_labels
     from lab.session import Session
+    from recon.detection_stretches import InMemoryDetections
     from recon.learn import learn_skeleton
     from recon.reconstruct import ReconstructionOptions, reconstruct
     from recon.skeleton import load_skeleton
-    from recon.detection_stretches import InMemoryDetections
     from recon.skeleton_ensemble import iter_pooled_segments, learn_skeleton_ensemble
 
     skeleton = load_skeleton("acm-rodent")

@@ -15,7 +15,8 @@ import numpy as np
 from lab.errors import InputDataError
 
 
-def _names(values: object, what: str, source: str) -> tuple[str, ...]:
+def check_names(values: object, what: str, source: str) -> tuple[str, ...]:
+    """Names as str, checked: at least one, no duplicates (``what`` and ``source`` name them in errors)."""
     names = tuple(str(v) for v in values)  # type: ignore[union-attr]
     if not names:
         raise InputDataError(f"{source}: {what}: expected at least one name, got none")
@@ -79,8 +80,8 @@ class MarkerLabels:
                source: str = "labels") -> MarkerLabels:
         """Validated constructor (``source`` names the origin in error messages)."""
         frames_ = check_frames(frames, source)
-        cams = _names(camera_names, "camera names", source)
-        marks = _names(marker_names, "marker names", source)
+        cams = check_names(camera_names, "camera names", source)
+        marks = check_names(marker_names, "marker names", source)
         uv_ = _check_uv(np.asarray(uv), frames_, cams, marks, source)
         for arr in (frames_, uv_):
             arr.setflags(write=False)
@@ -122,8 +123,8 @@ class MarkerDetections:
                marker_names: object, model: str, source: str = "detections") -> MarkerDetections:
         """Validated constructor (``source`` names the origin in error messages)."""
         frames_ = check_frames(frames, source)
-        cams = _names(camera_names, "camera names", source)
-        marks = _names(marker_names, "marker names", source)
+        cams = check_names(camera_names, "camera names", source)
+        marks = check_names(marker_names, "marker names", source)
         uv_ = _check_uv(np.asarray(uv), frames_, cams, marks, source)
         conf = np.asarray(confidence, dtype=np.float64)
         if conf.shape != uv_.shape[:-1]:

@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from detect.observations import MarkerDetections, MarkerLabels, check_frames
+from detect.observations import MarkerDetections, MarkerLabels, check_frames, check_names
+from lab.errors import InputDataError, SessionError
 from lab.session import Session
 
 _PX_ATTRS = {"origin": "centre of the top-left pixel (OpenCV)"}
@@ -68,21 +69,57 @@ def read_detections(session: Session, name: str | None = None) -> MarkerDetectio
 
 def read_detection_names(session: Session, name: str | None = None) -> tuple[np.ndarray, tuple[str, ...],
                                                                              tuple[str, ...]]:
-    """(frames, camera names, marker names) of ``/detection/<name>``, its uv and confidence unread."""
+    """The frames and names of ``/detection/<name>``, its ``uv`` and ``confidence`` checked without
+    reading them (for runs read a stretch at a time with :func:`read_detection_rows`).
+
+    Returns
+    -------
+    frames
+        (T,) int64 frame indices.
+    camera_names, marker_names
+        (C,) and (M,) names.
+
+    Raises
+    ------
+    InputDataError
+        If the frames are not increasing integers, a name list is empty or repeats a name, or
+        ``uv`` is not (T, C, M, 2) and ``confidence`` not (T, C, M).
+    SessionError
+        If ``uv`` or ``confidence`` lacks its ``dims`` or ``units``.
+    """
     base = session.run_path("detection", name)
-    return (check_frames(session.read_array(f"{base}/frame").data, f"{session.path}:{base}"),
-            tuple(str(c) for c in session.read_array(f"{base}/camera_names").data),
-            tuple(str(m) for m in session.read_array(f"{base}/marker_names").data))
+    source = f"{session.path}:{base}"
+    frames = check_frames(session.read_array(f"{base}/frame").data, source)
+    cameras = check_names(session.read_array(f"{base}/camera_names").data, "camera names", source)
+    markers = check_names(session.read_array(f"{base}/marker_names").data, "marker names", source)
+    for key, axes in (("uv", ("frame", "camera", "marker", "xy")), ("confidence", ("frame", "camera", "marker"))):
+        info = session.describe(f"{base}/{key}")
+        expected = (len(frames), len(cameras), len(markers), 2)[:len(axes)]
+        if info.shape != expected:
+            raise InputDataError(f"{source}: {key}: expected shape ({', '.join(axes)}) = {expected} from its "
+                                 f"{len(frames)} frames, {len(cameras)} cameras and {len(markers)} markers; "
+                                 f"got {info.shape}")
+        if len(info.dims) != len(axes) or info.units is None:
+            raise SessionError(f"dataset '{base}/{key}' in '{session.path}' lacks its 'dims' or 'units' attribute "
+                               f"(expected {len(axes)} axis names and a units string)")
+    return frames, cameras, markers
 
 
-def read_detection_rows(session: Session, name: str, start: int, stop: int) -> MarkerDetections:
-    """Rows ``start <= i < stop`` (positions along the frame axis) of ``/detection/<name>``,
-    checked like :func:`read_detections`; the other rows are not read (long recordings)."""
+def read_detection_rows(session: Session, name: str, start: int, stop: int, step: int = 1) -> MarkerDetections:
+    """Rows ``start, start + step, ... < stop`` (positions along the frame axis) of
+    ``/detection/<name>``, checked like :func:`read_detections`; the other rows are not read.
+
+    Raises
+    ------
+    InputDataError
+        For values :meth:`MarkerDetections.create` refuses; the message names the frames read.
+    """
     base = session.run_path("detection", name)
-    frames = session.read_rows(f"{base}/frame", start, stop)
+    frames = session.read_rows(f"{base}/frame", start, stop, step)
     where = (f"frames {frames[0]} to {frames[-1]}" if len(frames) and np.issubdtype(frames.dtype, np.integer)
              else f"rows {start} to {stop - 1}")
     return MarkerDetections.create(
-        frames, session.read_rows(f"{base}/uv", start, stop), session.read_rows(f"{base}/confidence", start, stop),
-        session.read_array(f"{base}/camera_names").data, session.read_array(f"{base}/marker_names").data,
-        str(session.read_attrs(base).get("model", "")), source=f"{session.path}:{base} ({where})")
+        frames, session.read_rows(f"{base}/uv", start, stop, step),
+        session.read_rows(f"{base}/confidence", start, stop, step), session.read_array(f"{base}/camera_names").data,
+        session.read_array(f"{base}/marker_names").data, str(session.read_attrs(base).get("model", "")),
+        source=f"{session.path}:{base} ({where})")

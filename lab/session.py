@@ -42,13 +42,11 @@ import numpy as np
 from lab import __version__
 from lab.axes import check_dims, check_units
 from lab.errors import (
-    InputDataError,
     MissingDataError,
     RigFileError,
     RunExistsError,
     SessionError,
 )
-from lab.hdf5_filters import require_filters
 from lab.provenance import (
     Step,
     append_record,
@@ -74,6 +72,7 @@ from lab.session_io import (
     parse_schema_version,
     read_attrs,
     read_labeled,
+    read_rows,
     set_labels,
     write_dataset,
 )
@@ -357,8 +356,20 @@ class Session:
         """
         return read_labeled(self._get(path), self._path)
 
-    def read_rows(self, path: str, start: int, stop: int) -> np.ndarray:
-        """Rows ``start <= i < stop`` of a numeric dataset's first axis, the rest left unread.
+    def read_rows(self, path: str, start: int, stop: int, step: int = 1) -> np.ndarray:
+        """Rows ``start, start + step, ... < stop`` of a numeric dataset's first axis, the rest unread.
+
+        Parameters
+        ----------
+        path
+            Absolute path of the dataset.
+        start, stop, step
+            A slice of the first axis (clipped to its length like a slice; ``step >= 1``).
+
+        Returns
+        -------
+        numpy.ndarray
+            ``(k, *shape[1:])`` in the dataset's dtype; ``dims``/``units`` are not checked here.
 
         Raises
         ------
@@ -369,14 +380,7 @@ class Session:
         DependencyError
             If the dataset is compressed with a filter this installation cannot decode.
         """
-        obj = self._get(path)
-        if isinstance(obj, h5py.Group):
-            raise MissingDataError(f"'{obj.name}' in '{self._path}' is a group, not a dataset")
-        if obj.ndim == 0 or h5py.check_string_dtype(obj.dtype):
-            raise InputDataError(f"'{obj.name}' in '{self._path}': expected a numeric array to read rows of; "
-                                 f"found {obj.dtype} of shape {obj.shape}")
-        require_filters(obj, str(self._path))
-        return np.asarray(obj[int(start):int(stop)])
+        return read_rows(self._get(path), self._path, start, stop, step)
 
     def read_attrs(self, path: str = "/") -> dict[str, Any]:
         """All attributes of the group or dataset at ``path`` as Python values.

@@ -19,7 +19,7 @@ import numpy as np
 
 from lab import __version__
 from lab.axes import check_dims, check_units
-from lab.errors import MissingDataError, NotASessionError, SchemaVersionError, SessionError
+from lab.errors import InputDataError, MissingDataError, NotASessionError, SchemaVersionError, SessionError
 from lab.hdf5_filters import require_filters
 
 log = logging.getLogger(__name__)
@@ -373,6 +373,20 @@ def read_labeled(obj: h5py.Group | h5py.Dataset, file: Path) -> LabeledArray:
                            f"{len(dims)} axes but its shape {obj.shape} has {obj.ndim}")
     return LabeledArray(data=data, dims=dims, units=str(attrs.pop("units")), attrs=attrs,
                         path=obj.name)
+
+
+def read_rows(obj: h5py.Group | h5py.Dataset, file: Path, start: int, stop: int, step: int = 1) -> np.ndarray:
+    """Rows ``start, start + step, ... < stop`` of a numeric dataset's first axis, the others unread
+    (:meth:`lab.session.Session.read_rows`); ``file`` is only used in messages."""
+    if isinstance(obj, h5py.Group):
+        raise MissingDataError(f"'{obj.name}' in '{file}' is a group, not a dataset")
+    if obj.ndim == 0 or h5py.check_string_dtype(obj.dtype):
+        raise InputDataError(f"'{obj.name}' in '{file}': expected a numeric array to read rows of; "
+                             f"found {obj.dtype} of shape {obj.shape}")
+    if int(step) < 1:
+        raise ValueError(f"step must be >= 1, got {step}")
+    require_filters(obj, str(file))
+    return np.asarray(obj[int(start):int(stop):int(step)])
 
 
 def missing_error(file: h5py.File, path: str, filename: Path) -> MissingDataError:

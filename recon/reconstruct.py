@@ -515,7 +515,8 @@ def reconstruct_segment(job: SegmentJob, progress: ReconstructionProgress | None
 def iter_segment_groups(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarray,
                         detections: DetectionStretches, group_lengths: np.ndarray, marker_offsets: np.ndarray, *,
                         options: ReconstructionOptions = ReconstructionOptions(),
-                        progress: ReconstructionProgress | None = None) -> Iterator[list[SegmentResult]]:
+                        progress: ReconstructionProgress | None = None,
+                        checked: bool = False) -> Iterator[list[SegmentResult]]:
     """Reconstruct segment by segment with one or more skeletons (bounded memory).
 
     Parameters
@@ -526,6 +527,8 @@ def iter_segment_groups(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarr
         for arrays, or a reader of a file (:mod:`recon.detection_stretches`).
     group_lengths, marker_offsets
         (S, G) and (S, M, 3) mm: S >= 1 skeletons, the main one first.
+    checked
+        True when the caller has already found a confident detection (skips that scan).
     Other parameters
         As for :func:`reconstruct`. With ``options.workers > 1`` the (segment, skeleton)
         jobs run in worker processes (:mod:`recon.segment_workers`) and ``progress`` sees the
@@ -546,7 +549,7 @@ def iter_segment_groups(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarr
         raise ValueError(f"expected (S, G) group lengths and (S, M, 3) marker offsets for S >= 1 skeletons; got "
                          f"shapes {lengths.shape} and {offsets.shape}")
     _check_inputs(skeleton, cameras, frames, detections)
-    if count_confident(detections, options.confidence_threshold)[1] == 0:
+    if not checked and count_confident(detections, options.confidence_threshold)[1] == 0:
         raise InputDataError(f"detections: no detection is finite and more confident than "
                              f"{options.confidence_threshold:g} in the {len(frames)} frames asked for")
     plan = plan_segments(len(frames), options.segment_frames, options.overlap_frames)

@@ -221,7 +221,8 @@ def pool_segments(parts: list[SegmentResult], cameras: CameraSet) -> SegmentResu
 def iter_pooled_segments(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarray,
                          detections: DetectionStretches, group_lengths: np.ndarray, marker_offsets: np.ndarray, *,
                          options: ReconstructionOptions = ReconstructionOptions(),
-                         progress: ReconstructionProgress | None = None) -> Iterator[SegmentResult]:
+                         progress: ReconstructionProgress | None = None,
+                         checked: bool = False) -> Iterator[SegmentResult]:
     """:func:`recon.reconstruct.iter_segments` with several skeletons, pooled segment by segment.
 
     Parameters
@@ -243,5 +244,5 @@ def iter_pooled_segments(skeleton: Skeleton, cameras: CameraSet, frames: np.ndar
         and left out of the remaining segments; only the main skeleton's errors propagate.
     """
     for parts in iter_segment_groups(skeleton, cameras, frames, detections, group_lengths, marker_offsets,
-                                     options=options, progress=progress):
+                                     options=options, progress=progress, checked=checked):
         yield pool_segments(parts, cameras)

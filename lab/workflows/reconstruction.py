@@ -8,6 +8,8 @@ soon as it is done into ``/reconstruction/<name>`` (layout: :mod:`recon.reconstr
 inside one provenance step. The detections are read a stretch of frames at a time (once to check
 them all before any work, then a segment at a time), so memory does not grow with the length
 of the recording beyond the frame indices and 4 bytes per confident detection for the summary.
+The run's layout (shapes, names, dims and units) is checked whole; its values only in the frames
+asked for.
 
 Everything a user can get wrong (missing runs, too few cameras, markers the skeleton does
 not know, frame ranges outside the run, no confident detection, a damaged calibration or
@@ -166,27 +168,41 @@ class PartialReconstructionError(NumericalError):
 
 
 class _StoredDetections:
-    """A detections run's frames ``positions`` read from the session a stretch at a time, aligned
-    (:class:`recon.detection_stretches.DetectionStretches`)."""
+    """The frames at ``positions`` of a detections run, read from the session a stretch at a time and
+    aligned (:class:`recon.detection_stretches.DetectionStretches`).
 
-    def __init__(self, session: Session, run: str, positions: np.ndarray, alignment: DetectionAlignment) -> None:
-        self._session, self._run, self._positions, self._alignment = session, run, positions, alignment
+    ``positions`` are evenly spaced rows of the run (a range, every ``step``-th: see
+    :func:`_frame_positions`), so each read is one strided slice; ``frames`` are the frame indices
+    they held when checked, compared again at every read (the run may not change in between).
+    """
+
+    def __init__(self, session: Session, run: str, positions: np.ndarray, frames: np.ndarray,
+                 alignment: DetectionAlignment) -> None:
+        steps = np.unique(np.diff(positions))
+        if len(steps) > 1:
+            raise ValueError(f"positions must be evenly spaced; got steps {steps[:5]}")
+        self._step = int(steps[0]) if len(steps) else 1
+        self._session, self._run, self._alignment = session, run, alignment
+        self._positions, self._frames = positions, frames
 
     @property
     def shape(self) -> tuple[int, int, int]:
+        """(T, C, M)."""
         return len(self._positions), len(self._alignment.camera_columns), self._alignment.n_markers
 
     def read(self, start: int, stop: int) -> tuple[np.ndarray, np.ndarray]:
+        """(k, C, M, 2) px and (k, C, M) of positions ``start <= t < stop``."""
         from detect.session_io import read_detection_rows
 
         rows = self._positions[start:stop]
         if not len(rows):
             c, m = self.shape[1:]
             return np.zeros((0, c, m, 2)), np.zeros((0, c, m))
-        first = int(rows[0])
-        stretch = read_detection_rows(self._session, self._run, first, int(rows[-1]) + 1)
-        uv, confidence = self._alignment.apply(stretch.uv[rows - first], stretch.confidence[rows - first])
-        return uv, confidence
+        stretch = read_detection_rows(self._session, self._run, int(rows[0]), int(rows[-1]) + 1, self._step)
+        if not np.array_equal(stretch.frames, self._frames[start:stop]):
+            raise InputDataError(f"{self._session.path}:/detection/{self._run}: frame: the run changed while it was "
+                                 f"being reconstructed (frames {self._frames[start]} to {self._frames[stop - 1]})")
+        return self._alignment.apply(stretch.uv, stretch.confidence)
 
 
 @dataclass(frozen=True, eq=False)
@@ -271,7 +287,8 @@ def _read_inputs(session: Session, path: Path, detections_path: str, skeleton_pa
     alignment = plan_detection_alignment(camera_names, marker_names, cameras, skeleton, source)
     frames = run_frames[positions]
     # every stretch read and checked now, before any work (a bad value late in a long run fails here)
-    finite, confident = count_confident(_StoredDetections(session, run_name, positions, alignment), threshold)
+    finite, confident = count_confident(_StoredDetections(session, run_name, positions, frames, alignment),
+                                        threshold)
     if not confident:
         raise InputDataError(f"{source}: none of the {finite} finite detections of frames {frames[0]} to "
                              f"{frames[-1]} is more confident than {threshold:g} (--confidence); nothing to "
@@ -403,9 +420,9 @@ def reconstruct_session(session_path: str | os.PathLike[str], *, detections_run:
                 writer = ReconstructionWriter(run, shape)
                 # read a segment at a time: memory does not grow with the recording's length
                 detections = _StoredDetections(session, detections_path.rsplit("/", 1)[1], inputs.positions,
-                                               inputs.alignment)
+                                               inputs.frames, inputs.alignment)
                 for segment in iter_pooled_segments(skeleton, cameras, inputs.frames, detections, lengths, offsets,
-                                                    options=options, progress=progress):
+                                                    options=options, progress=progress, checked=True):
                     uv, confidence = detections.read(segment.start, segment.stop)
                     valid = np.isfinite(uv).all(-1) & (confidence > options.confidence_threshold)
                     rms, count, used = _reprojection(segment.reprojected_px, uv, valid)

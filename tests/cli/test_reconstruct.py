@@ -295,11 +295,14 @@ def _all_missing(frames, uv, confidence, cameras, markers):
     (["--confidence", "1.0"], None, 5, ["/detection/sim", "more confident than 1 (--confidence)"]),
     (["--detections", "late"], "late-bad-confidence", 5,
      ["/detection/late (frames 110 to 119)", "confidence: expected finite values in [0, 1]"]),
+    (["--detections", "short"], "short-uv", 5,
+     ["/detection/short: uv: expected shape (frame, camera, marker, xy) = (120, 4, 43, 2)", "got (100, 4, 43, 2)"]),
     (["--calibration", "broken"], "broken-calibration", 5,
      ["/calibration/broken", "camera 'cam1'", "'camera_matrix' must be finite"]),
     (["--skeleton", "nope"], None, 4, ["has no skeleton run 'nope'", "truth"]),
 ], ids=["one-camera", "start-after-end", "stop-after-end", "empty-range", "one-frame", "other-markers",
-        "nan-offsets", "all-nan", "none-confident", "late-bad-confidence", "nan-calibration", "missing-run"])
+        "nan-offsets", "all-nan", "none-confident", "late-bad-confidence", "short-uv", "nan-calibration",
+        "missing-run"])
 def test_bad_inputs_are_refused_before_anything_is_written(session: Path, capsys: pytest.CaptureFixture[str],
                                                            monkeypatch: pytest.MonkeyPatch, arguments, prepare,
                                                            code, fragments) -> None:
@@ -323,6 +326,11 @@ def test_bad_inputs_are_refused_before_anything_is_written(session: Path, capsys
                 if key == "confidence":
                     data[115, 1, 2] = 1.5
                 r.write_array(key, data, dims=a.dims, units=a.units)
+    elif prepare == "short-uv":                 # checked whole before any stretch is read
+        with Session.open(session, "r+") as s, s.new_run("detection", "short") as r:
+            for key in ("frame", "uv", "confidence", "camera_names", "marker_names"):
+                a = s.read_array(f"/detection/sim/{key}")
+                r.write_array(key, a.data[:100] if key == "uv" else a.data, dims=a.dims, units=a.units)
     elif prepare == "broken-calibration":
         with Session.open(session, "r+") as s, s.new_run("calibration", "broken") as r:
             for key in ("camera_names", "K", "distortion", "rvec", "tvec", "image_size"):
@@ -440,9 +448,10 @@ def test_the_detections_are_read_a_stretch_at_a_time(session: Path, monkeypatch:
     whole: list[str] = []
     read_rows, read_array = Session.read_rows, Session.read_array
 
-    def spy_rows(self, path, start, stop):
-        reads.append((path, start, stop))
-        return read_rows(self, path, start, stop)
+    def spy_rows(self, path, start, stop, step=1):
+        rows = read_rows(self, path, start, stop, step)
+        reads.append((path, step, len(rows)))
+        return rows
 
     def spy_array(self, path):
         whole.append(path)
@@ -454,9 +463,10 @@ def test_the_detections_are_read_a_stretch_at_a_time(session: Path, monkeypatch:
     outcome = reconstruct_session(session, start=10, stop=110, step=2, name="stretches", options=options)
     monkeypatch.undo()
     assert not [p for p in whole if p.startswith("/detection/sim/") and p.rsplit("/", 1)[1] in ("uv", "confidence")]
-    spans = [stop - start for path, start, stop in reads if path == "/detection/sim/uv"]
-    # 50 frames every 2nd: the check in stretches of 25 (49 rows), segments of 20 + 2 x 5 (<= 59 rows)
-    assert spans and max(spans) <= 59 and min(spans) >= 1
+    uv_reads = [(step, rows) for path, step, rows in reads if path == "/detection/sim/uv"]
+    # 50 frames, every 2nd row: the check in 2 stretches of 25; segments 0-19, 20-39, 40-49 with 5 frames
+    # of overlap (25, 30, 15 read); each segment's own frames again for the summary (20, 20, 10)
+    assert sorted(uv_reads) == sorted((2, n) for n in (25, 25, 25, 30, 15, 20, 20, 10))
     with Session.open(session) as s:
         stored = read_reconstruction(s, "stretches")
         detections = read_detections(s, "sim")
@@ -474,3 +484,25 @@ def test_the_detections_are_read_a_stretch_at_a_time(session: Path, monkeypatch:
     assert outcome.detections_used == int(valid.sum())
     error = np.linalg.norm(memory.reprojected_px - uv[pick], axis=-1)[valid]
     assert outcome.reprojection_px == pytest.approx((np.median(error), np.percentile(error, 95)), rel=1e-5)
+
+
+def test_a_run_that_changes_while_it_is_read_is_refused(session: Path) -> None:
+    """The frames checked are the frames used: a stretch whose frame indices differ is an error."""
+    from lab.errors import InputDataError
+    from lab.workflows.alignment import plan_detection_alignment
+    from lab.workflows.reconstruction import _StoredDetections
+
+    with Session.open(session) as s:
+        d = read_detections(s, "sim")
+        cameras = read_calibration(s, "truth")
+        plan = plan_detection_alignment(d.camera_names, d.marker_names, cameras, load_skeleton("acm-rodent"), "sim")
+        positions = np.arange(0, 120, 3)
+        stored = _StoredDetections(s, "sim", positions, d.frames[positions], plan)
+        uv, confidence = stored.read(4, 9)
+        np.testing.assert_array_equal(uv, plan.apply(d.uv, d.confidence)[0][positions[4:9]])
+        assert confidence.shape == (5, 4, 43)
+        shifted = _StoredDetections(s, "sim", positions, d.frames[positions] + 1, plan)
+        with pytest.raises(InputDataError, match="changed while it was being reconstructed"):
+            shifted.read(4, 9)
+        with pytest.raises(ValueError, match="evenly spaced"):
+            _StoredDetections(s, "sim", np.array([0, 1, 3]), d.frames[[0, 1, 3]], plan)
