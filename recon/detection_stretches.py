@@ -9,7 +9,6 @@ memory of a reconstruction does not grow with the length of the recording.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -17,7 +16,7 @@ import numpy as np
 
 from lab.errors import InputDataError
 
-__all__ = ["SCAN_FRAMES", "DetectionStretches", "InMemoryDetections", "count_confident"]
+__all__ = ["SCAN_FRAMES", "DetectionStretches", "InMemoryDetections", "confident", "count_confident"]
 
 #: Frames per read when a whole recording is scanned (bounds the memory of the scan).
 SCAN_FRAMES = 10_000
@@ -79,18 +78,19 @@ class InMemoryDetections:
         return self.uv[start:stop], self.confidence[start:stop]
 
 
-def _stretches(detections: DetectionStretches, frames: int) -> Iterator[tuple[np.ndarray, np.ndarray]]:
-    total = detections.shape[0]
-    for start in range(0, total, frames):
-        yield detections.read(start, min(total, start + frames))
+def confident(uv: np.ndarray, confidence: np.ndarray, threshold: float) -> np.ndarray:
+    """(k, C, M) bool: the detections that count, finite and more confident than ``threshold``,
+    of (k, C, M, 2) px and (k, C, M)."""
+    return np.isfinite(uv).all(-1) & (np.asarray(confidence) > threshold)
 
 
 def count_confident(detections: DetectionStretches, threshold: float) -> tuple[int, int]:
     """(finite detections, finite detections more confident than ``threshold``), read
     :data:`SCAN_FRAMES` frames at a time."""
-    finite = confident = 0
-    for uv, confidence in _stretches(detections, SCAN_FRAMES):
-        ok = np.isfinite(uv).all(-1)
-        finite += int(ok.sum())
-        confident += int((ok & (confidence > threshold)).sum())
-    return finite, confident
+    finite = counted = 0
+    total = detections.shape[0]
+    for start in range(0, total, SCAN_FRAMES):
+        uv, confidence = detections.read(start, min(total, start + SCAN_FRAMES))
+        finite += int(np.isfinite(uv).all(-1).sum())
+        counted += int(confident(uv, confidence, threshold).sum())
+    return finite, counted

@@ -46,7 +46,7 @@ import torch
 
 from lab.errors import InputDataError, LabError
 from recon.camera import CameraSet
-from recon.detection_stretches import DetectionStretches, InMemoryDetections, count_confident
+from recon.detection_stretches import DetectionStretches, InMemoryDetections, confident, count_confident
 from recon.em import EMOptions, expectation_maximisation
 from recon.latent import PoseSpace
 from recon.measurement import MarkerObservationModel
@@ -561,7 +561,7 @@ def iter_segment_groups(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarr
         for index, (start, stop, p0, p1) in enumerate(plan):
             uv, confidence = detections.read(p0, p1)       # once per segment, for every skeleton
             uv = np.asarray(uv, dtype=float)
-            valid = np.isfinite(uv).all(-1) & (np.asarray(confidence) > options.confidence_threshold)
+            valid = confident(uv, confidence, options.confidence_threshold)
             for s in range(count):
                 if s not in in_use:             # left out after an exception
                     continue

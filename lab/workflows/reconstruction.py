@@ -360,6 +360,7 @@ def reconstruct_session(session_path: str | os.PathLike[str], *, detections_run:
     NumericalError
         When every segment failed (nothing is stored).
     """
+    from recon.detection_stretches import confident
     from recon.latent import PoseSpace
     from recon.reconstruct import (
         TEMPORAL_VARIANTS,
@@ -424,7 +425,7 @@ def reconstruct_session(session_path: str | os.PathLike[str], *, detections_run:
                 for segment in iter_pooled_segments(skeleton, cameras, inputs.frames, detections, lengths, offsets,
                                                     options=options, progress=progress, checked=True):
                     uv, confidence = detections.read(segment.start, segment.stop)
-                    valid = np.isfinite(uv).all(-1) & (confidence > options.confidence_threshold)
+                    valid = confident(uv, confidence, options.confidence_threshold)
                     rms, count, used = _reprojection(segment.reprojected_px, uv, valid)
                     writer.write_segment(segment, rms, count)
                     errors.append(used)
