@@ -78,6 +78,10 @@ JOINT_GROUPS = {"head_spine": ("head", "spine"), "tail": ("tail",),
 TRUE_SKELETON_ROW = "acm-true-skeleton"
 #: the ACM with the unscented pass itself reported (``--final-pass unscented``, acm-model.md as written)
 UNSCENTED_ROW = "acm-unscented-final-pass"
+#: the ACM without the floor in reconstruction (same learned skeleton), and without it anywhere
+#: (skeleton learned with ``floor_px_per_mm=None`` too): the model before the floor (recon.floor)
+NO_FLOOR_ROW = "acm-no-floor"
+NO_FLOOR_ANYWHERE_ROW = "acm-no-floor-in-learning-or-reconstruction"
 BOOTSTRAP_BLOCK_FRAMES = 100  # one second of the real rig's 100 Hz recording
 
 
@@ -282,7 +286,7 @@ def within_2sd_by_group(skeleton, z: np.ndarray) -> dict[str, float]:
 def _accuracy_one(frames: int, seed: int, step: int = 1, variants: tuple[str, ...] = VARIANTS) -> list[dict]:
     from detect.session_io import read_labels
     from lab.session import Session
-    from recon.learn import learn_skeleton
+    from recon.learn import LearningOptions, learn_skeleton
     from recon.reconstruct import ReconstructionOptions, reconstruct
     from recon.skeleton import load_skeleton
 
@@ -294,6 +298,8 @@ def _accuracy_one(frames: int, seed: int, step: int = 1, variants: tuple[str, ..
         with Session.open(path) as s:
             labels = read_labels(s, "sim")
     learned = learn_skeleton(skeleton, cameras, labels.frames, labels.uv, species="rat", weight_g=300.0)
+    learned_no_floor = learn_skeleton(skeleton, cameras, labels.frames, labels.uv, species="rat", weight_g=300.0,
+                                      options=LearningOptions(floor_px_per_mm=None))
     if step > 1:                                   # every step-th frame, as the real rig's dt = 5
         pick = slice(None, None, step)
         det = type(det).create(det.frames[pick], det.uv[pick], det.confidence[pick], det.camera_names,
@@ -308,12 +314,16 @@ def _accuracy_one(frames: int, seed: int, step: int = 1, variants: tuple[str, ..
                "wall_s": time.perf_counter() - started, "em_iterations": result.segments[0].iterations}
         row.update(_metrics(skeleton, result, truth, valid, step))
         rows.append(row)
-    extra = [(UNSCENTED_ROW, learned.group_lengths, learned.marker_offsets, "unscented"),
-             (TRUE_SKELETON_ROW, truth["group_lengths"], truth["marker_offsets"], "linearised")]
-    for name, lengths, offsets, final_pass in extra:
+    default_floor = ReconstructionOptions().floor_sd_mm
+    extra = [(UNSCENTED_ROW, learned.group_lengths, learned.marker_offsets, "unscented", default_floor),
+             (TRUE_SKELETON_ROW, truth["group_lengths"], truth["marker_offsets"], "linearised", default_floor),
+             (NO_FLOOR_ROW, learned.group_lengths, learned.marker_offsets, "linearised", None),
+             (NO_FLOOR_ANYWHERE_ROW, learned_no_floor.group_lengths, learned_no_floor.marker_offsets, "linearised",
+              None)]
+    for name, lengths, offsets, final_pass, floor in extra:
         started = time.perf_counter()
         result = reconstruct(skeleton, cameras, det.frames, det.uv, det.confidence, lengths, offsets,
-                             options=ReconstructionOptions(variant="acm", final_pass=final_pass))
+                             options=ReconstructionOptions(variant="acm", final_pass=final_pass, floor_sd_mm=floor))
         row = {"seed": seed, "frames": frames, "step": step, "variant": name,
                "wall_s": time.perf_counter() - started, "em_iterations": result.segments[0].iterations}
         row.update(_metrics(skeleton, result, truth, valid, step))
@@ -337,7 +347,8 @@ def accuracy(args: argparse.Namespace) -> None:
                 print(line, flush=True)
     keys = [k for k in rows[0] if k not in ("seed", "frames", "step", "variant")]
     print("\nmedian over seeds:")
-    for variant in (*(args.variants or VARIANTS), UNSCENTED_ROW, TRUE_SKELETON_ROW):
+    for variant in (*(args.variants or VARIANTS), UNSCENTED_ROW, TRUE_SKELETON_ROW, NO_FLOOR_ROW,
+                    NO_FLOOR_ANYWHERE_ROW):
         sel = [r for r in rows if r["variant"] == variant]
         summary = {k: statistics.median(r.get(k, math.nan) for r in sel) for k in keys
                    if all(isinstance(r.get(k), (int, float)) for r in sel)}
@@ -378,7 +389,9 @@ def load_real(session: Path, run: str, start: int, stop: int, step: int, skeleto
 
 
 def _real_one(session: Path, run: str, start: int, stop: int, step: int, variant: str, leave_out: int | None,
-              em=None, skeleton_run: str = "learned", final_pass: str = "linearised") -> dict:
+              em=None, skeleton_run: str = "learned", final_pass: str = "linearised",
+              floor_sd_mm: float | None | str = "default") -> dict:
+    """One reconstruction's figures (``floor_sd_mm``: "default" keeps ReconstructionOptions')."""
     from recon.em import EMOptions
     from recon.reconstruct import ReconstructionOptions, reconstruct
 
@@ -387,7 +400,9 @@ def _real_one(session: Path, run: str, start: int, stop: int, step: int, variant
     if leave_out is not None:
         used_conf[:, leave_out] = 0.0
     started = time.perf_counter()
-    options = ReconstructionOptions(variant=variant, final_pass=final_pass, em=EMOptions() if em is None else em)
+    floor = {} if floor_sd_mm == "default" else {"floor_sd_mm": floor_sd_mm}
+    options = ReconstructionOptions(variant=variant, final_pass=final_pass, em=EMOptions() if em is None else em,
+                                    **floor)
     result = reconstruct(skeleton, cameras, frames, uv, used_conf, lengths, offsets, options=options)
     wall = time.perf_counter() - started
     confident = np.isfinite(uv[..., 0]) & (conf > 0.9)

@@ -91,8 +91,9 @@ def _pose(state, rvec, chain, frame, joint, local, free_flat_index, bounded, cen
 
 @numba.njit(**_FAST)
 def _project(full, frame, joint, marker_joint, marker_bone, marker_offsets, rotation, translation, focal,
-             principal, distortion, inverse_half_size):
-    """Frames and joints of one pose -> ``full`` (M * C * 2,) normalised positions, native layout."""
+             principal, distortion, inverse_half_size, floor_slot, floor_height, floor_inverse_sd):
+    """Frames and joints of one pose -> ``full`` (M * C * 2 + K,): the normalised positions in the
+    native layout, then the K floor markers' penetrations (:mod:`recon.floor`)."""
     n_markers = marker_joint.shape[0]
     n_cameras = rotation.shape[0]
     # markers X_j + C_b v_m and their projections (OpenCV's five-coefficient model)
@@ -109,6 +110,10 @@ def _project(full, frame, joint, marker_joint, marker_bone, marker_offsets, rota
             px += ox
             py += oy
             pz += oz
+        slot = floor_slot[m]
+        if slot >= 0:                              # a floor marker: its penetration min(0, z - h) / sd
+            below = pz - floor_height[slot]
+            full[n_markers * n_cameras * 2 + slot] = below * floor_inverse_sd[slot] if below < 0.0 else 0.0
         for cam in range(n_cameras):
             xc = rotation[cam, 0, 0] * px + rotation[cam, 0, 1] * py + rotation[cam, 0, 2] * pz + translation[cam, 0]
             yc = rotation[cam, 1, 0] * px + rotation[cam, 1, 1] * py + rotation[cam, 1, 2] * pz + translation[cam, 1]
@@ -135,28 +140,31 @@ def _project(full, frame, joint, marker_joint, marker_bone, marker_offsets, rota
 def _one_pose(state, full, rvec, chain, frame, joint, local, free_flat_index, bounded, centre, half_range,
               bone_order, bone_parent_joint, bone_parent_bone, rest_rotation, bone_lengths, marker_joint,
               marker_bone, marker_offsets, rotation, translation, focal, principal, distortion,
-              inverse_half_size):
-    """One latent state (n,) -> ``full`` (M * C * 2,) normalised positions, native layout."""
+              inverse_half_size, floor_slot, floor_height, floor_inverse_sd):
+    """One latent state (n,) -> ``full`` (M * C * 2 + K,), see :func:`_project`."""
     _pose(state, rvec, chain, frame, joint, local, free_flat_index, bounded, centre, half_range, bone_order,
           bone_parent_joint, bone_parent_bone, rest_rotation, bone_lengths)
     _project(full, frame, joint, marker_joint, marker_bone, marker_offsets, rotation, translation, focal,
-             principal, distortion, inverse_half_size)
+             principal, distortion, inverse_half_size,
+             floor_slot, floor_height, floor_inverse_sd)
 
 
 @numba.njit(parallel=True, **_JIT)
 def measure_poses(states, entries, out, blocks, free_flat_index, bounded, centre, half_range, bone_order,
                   bone_parent_joint, bone_parent_bone, rest_rotation, bone_lengths, marker_joint, marker_bone,
-                  marker_offsets, rotation, translation, focal, principal, distortion, inverse_half_size):
+                  marker_offsets, rotation, translation, focal, principal, distortion, inverse_half_size,
+                  floor_slot, floor_height, floor_inverse_sd):
     """(N, n) states -> ``out`` (N, k): the native entries ``entries`` (k,) of each pose's h."""
     n_poses = states.shape[0]
-    width = marker_joint.shape[0] * rotation.shape[0] * 2
+    width = marker_joint.shape[0] * rotation.shape[0] * 2 + floor_height.shape[0]
     for block in numba.prange(blocks):
         rvec, chain, frame, joint, local, full = _work_arrays(bone_order.shape[0], width)
         for p in range(block * n_poses // blocks, (block + 1) * n_poses // blocks):
             _one_pose(states[p], full, rvec, chain, frame, joint, local, free_flat_index, bounded, centre,
                       half_range, bone_order, bone_parent_joint, bone_parent_bone, rest_rotation, bone_lengths,
                       marker_joint, marker_bone, marker_offsets, rotation, translation, focal, principal,
-                      distortion, inverse_half_size)
+                      distortion, inverse_half_size,
+                      floor_slot, floor_height, floor_inverse_sd)
             for k in range(entries.shape[0]):
                 out[p, k] = full[entries[k]]
 
@@ -165,16 +173,17 @@ def measure_poses(states, entries, out, blocks, free_flat_index, bounded, centre
 def measure_poses_serial(states, entries, out, free_flat_index, bounded, centre, half_range, bone_order,
                          bone_parent_joint, bone_parent_bone, rest_rotation, bone_lengths, marker_joint,
                          marker_bone, marker_offsets, rotation, translation, focal, principal, distortion,
-                         inverse_half_size):
+                         inverse_half_size, floor_slot, floor_height, floor_inverse_sd):
     """:func:`measure_poses` in the calling thread, for the few poses of one filter step (where
     waking the thread pool costs more than it saves)."""
-    width = marker_joint.shape[0] * rotation.shape[0] * 2
+    width = marker_joint.shape[0] * rotation.shape[0] * 2 + floor_height.shape[0]
     rvec, chain, frame, joint, local, full = _work_arrays(bone_order.shape[0], width)
     for p in range(states.shape[0]):
         _one_pose(states[p], full, rvec, chain, frame, joint, local, free_flat_index, bounded, centre,
                   half_range, bone_order, bone_parent_joint, bone_parent_bone, rest_rotation, bone_lengths,
                   marker_joint, marker_bone, marker_offsets, rotation, translation, focal, principal,
-                  distortion, inverse_half_size)
+                  distortion, inverse_half_size,
+                  floor_slot, floor_height, floor_inverse_sd)
         for k in range(entries.shape[0]):
             out[p, k] = full[entries[k]]
 
@@ -183,14 +192,14 @@ def measure_poses_serial(states, entries, out, free_flat_index, bounded, centre,
 def mean_squared_residuals(points, observations, entries, out, blocks, free_flat_index, bounded, centre, half_range,
                            bone_order, bone_parent_joint, bone_parent_bone, rest_rotation, bone_lengths,
                            marker_joint, marker_bone, marker_offsets, rotation, translation, focal, principal,
-                           distortion, inverse_half_size):
+                           distortion, inverse_half_size, floor_slot, floor_height, floor_inverse_sd):
     """Per frame, the mean over its sigma points of ``(y - h(point))**2``.
 
     ``points`` (F, P, n) states, ``observations`` (F, k) y at the native ``entries`` (k,);
     ``out`` (F, k) receives the means (NaN where a point projected behind a camera).
     """
     n_frames, n_points = points.shape[0], points.shape[1]
-    width = marker_joint.shape[0] * rotation.shape[0] * 2
+    width = marker_joint.shape[0] * rotation.shape[0] * 2 + floor_height.shape[0]
     for block in numba.prange(blocks):
         rvec, chain, frame, joint, local, full = _work_arrays(bone_order.shape[0], width)
         for f in range(block * n_frames // blocks, (block + 1) * n_frames // blocks):
@@ -200,7 +209,8 @@ def mean_squared_residuals(points, observations, entries, out, blocks, free_flat
                 _one_pose(points[f, p], full, rvec, chain, frame, joint, local, free_flat_index, bounded, centre,
                           half_range, bone_order, bone_parent_joint, bone_parent_bone, rest_rotation,
                           bone_lengths, marker_joint, marker_bone, marker_offsets, rotation, translation, focal,
-                          principal, distortion, inverse_half_size)
+                          principal, distortion, inverse_half_size,
+                          floor_slot, floor_height, floor_inverse_sd)
                 for k in range(entries.shape[0]):
                     residual = observations[f, k] - full[entries[k]]
                     out[f, k] += residual * residual
@@ -311,7 +321,8 @@ def cubature_filter(observations, weights, initial_mean, initial_covariance, tra
                     observation_variance, entries, means, covariances, log_likelihood, status, jitter_start,
                     jitter_max, free_flat_index, bounded, centre, half_range, bone_order, bone_parent_joint,
                     bone_parent_bone, rest_rotation, bone_lengths, marker_joint, marker_bone, marker_offsets,
-                    rotation, translation, focal, principal, distortion, inverse_half_size):
+                    rotation, translation, focal, principal, distortion, inverse_half_size, floor_slot,
+                    floor_height, floor_inverse_sd):
     """The cubature Kalman filter of :func:`recon.unscented.unscented_filter`, chain by chain.
 
     Parameters (K chains, T frames, d entries, n states)
@@ -332,7 +343,7 @@ def cubature_filter(observations, weights, initial_mean, initial_covariance, tra
     """
     n_chains, n_frames, d = observations.shape
     n = initial_mean.shape[1]
-    width = marker_joint.shape[0] * rotation.shape[0] * 2
+    width = marker_joint.shape[0] * rotation.shape[0] * 2 + floor_height.shape[0]
     log_2pi = math.log(2.0 * math.pi)
     spread = math.sqrt(n)
     for k in range(n_chains):
@@ -373,7 +384,8 @@ def cubature_filter(observations, weights, initial_mean, initial_covariance, tra
                 _one_pose(point, full, rvec, chain, frame, joint, local, free_flat_index, bounded, centre,
                           half_range, bone_order, bone_parent_joint, bone_parent_bone, rest_rotation,
                           bone_lengths, marker_joint, marker_bone, marker_offsets, rotation, translation, focal,
-                          principal, distortion, inverse_half_size)
+                          principal, distortion, inverse_half_size,
+                          floor_slot, floor_height, floor_inverse_sd)
                 for j in range(d):
                     predicted_y[j, i] = full[entries[j]]
             # the observed entries whose h is finite at every point

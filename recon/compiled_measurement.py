@@ -16,7 +16,8 @@ without it (or with ``KINELAB_COMPILED_MEASUREMENT=0``) the factories here retur
 the callers keep the torch path.
 
 Output layout of ``h``: the projection's native ``(marker, camera, xy)`` order, flattened, in
-normalised units ``u / (W/2) - 1``; NaN for a marker behind a camera (depth <= 0).
+normalised units ``u / (W/2) - 1``; NaN for a marker behind a camera (depth <= 0). With a
+floor (:mod:`recon.floor`) the K floor markers' penetrations follow, in the floor's order.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from functools import cache
 import numpy as np
 import torch
 
+from recon.floor import FloorConstraint
 from recon.latent import PoseSpace
 
 log = logging.getLogger(__name__)
@@ -67,6 +69,10 @@ class MeasurementTables:
     rotation, translation, focal, principal, distortion, inverse_half_size
         Camera parameters: (C, 3, 3) world-to-camera R, (C, 3) t mm, (C, 2) px, (C, 2) px,
         (C, 5) OpenCV ``k1, k2, p1, p2, k3``, (C, 2) ``2/W, 2/H``.
+    floor_slot, floor_height, floor_inverse_sd
+        The floor (:mod:`recon.floor`): (M,) each marker's row among the K penetrations that
+        follow the projections in ``h``'s output (-1: not a floor marker), (K,) the floor's
+        height, mm, and (K,) ``1 / sd``, 1/mm. K = 0 without a floor.
     """
 
     free_flat_index: np.ndarray
@@ -87,16 +93,26 @@ class MeasurementTables:
     principal: np.ndarray
     distortion: np.ndarray
     inverse_half_size: np.ndarray
+    floor_slot: np.ndarray
+    floor_height: np.ndarray
+    floor_inverse_sd: np.ndarray
 
     @classmethod
     def create(cls, space: PoseSpace, bone_lengths: np.ndarray, marker_offsets: np.ndarray,
                rotation: np.ndarray, translation: np.ndarray, focal: np.ndarray, principal: np.ndarray,
-               distortion: np.ndarray, image_size: np.ndarray) -> MeasurementTables:
+               distortion: np.ndarray, image_size: np.ndarray, floor: FloorConstraint | None = None
+               ) -> MeasurementTables:
         """Collect the tables of one animal and rig (shapes as in the attributes; ``image_size``
-        (C, 2) px)."""
+        (C, 2) px; ``floor`` None: no penetrations in the output)."""
         skeleton = space.skeleton
         f64 = lambda a: np.ascontiguousarray(a, dtype=np.float64)
         i64 = lambda a: np.ascontiguousarray(a, dtype=np.int64)
+        if floor is None:
+            slots, height, inverse_sd = np.full(skeleton.n_markers, -1), np.zeros(0), np.zeros(0)
+        else:
+            slots = floor.marker_slots(skeleton.n_markers)
+            height = np.full(floor.n_markers, floor.height_mm)
+            inverse_sd = np.full(floor.n_markers, 1.0 / floor.sd_mm)
         return cls(
             free_flat_index=i64(space.free_flat_index), bounded=np.ascontiguousarray(space.bounded, dtype=np.bool_),
             centre=f64(space.centre), half_range=f64(np.where(space.bounded, space.half_range, 1.0)),
@@ -106,13 +122,20 @@ class MeasurementTables:
             marker_joint=i64(skeleton.marker_joint), marker_bone=i64(skeleton.marker_bone),
             marker_offsets=f64(marker_offsets), rotation=f64(rotation), translation=f64(translation),
             focal=f64(focal), principal=f64(principal), distortion=f64(distortion),
-            inverse_half_size=f64(2.0 / np.asarray(image_size, dtype=np.float64)))
+            inverse_half_size=f64(2.0 / np.asarray(image_size, dtype=np.float64)),
+            floor_slot=i64(slots), floor_height=f64(height), floor_inverse_sd=f64(inverse_sd))
+
+    @property
+    def width(self) -> int:
+        """Entries of ``h``'s whole output: M * C * 2 projections, then K penetrations."""
+        return self.marker_joint.shape[0] * self.rotation.shape[0] * 2 + self.floor_height.shape[0]
 
     def arguments(self) -> tuple[np.ndarray, ...]:
         return (self.free_flat_index, self.bounded, self.centre, self.half_range, self.bone_order,
                 self.bone_parent_joint, self.bone_parent_bone, self.rest_rotation, self.bone_lengths,
                 self.marker_joint, self.marker_bone, self.marker_offsets, self.rotation, self.translation,
-                self.focal, self.principal, self.distortion, self.inverse_half_size)
+                self.focal, self.principal, self.distortion, self.inverse_half_size, self.floor_slot,
+                self.floor_height, self.floor_inverse_sd)
 
 
 @cache
@@ -294,8 +317,7 @@ def compiled_measurement(tables: MeasurementTables, entries: np.ndarray | None) 
     kernels = _kernels()
     if kernels is None:
         return None
-    width = tables.marker_joint.shape[0] * tables.rotation.shape[0] * 2
-    return CompiledMeasurement(kernels, tables, np.arange(width) if entries is None else entries)
+    return CompiledMeasurement(kernels, tables, np.arange(tables.width) if entries is None else entries)
 
 
 def compiled_rts_smoother(means: torch.Tensor, covariances: torch.Tensor, transition_covariance: torch.Tensor,

@@ -150,12 +150,13 @@ def _mean_squared_residuals(measure: MeasurementFunction, points: torch.Tensor, 
 
 
 def observation_variance_update(measure: MeasurementFunction, smoothed: SmootherResult, observations: torch.Tensor,
-                                observed: torch.Tensor, previous: torch.Tensor, chunk_frames: int = 200
-                                ) -> torch.Tensor:
+                                observed: torch.Tensor, previous: torch.Tensor, chunk_frames: int = 200,
+                                fixed: torch.Tensor | None = None) -> torch.Tensor:
     """The M-step's diagonal ``R`` by the cubature rule over ``N(m^s_t, P^s_t)``, (d,).
 
     ``observations``/``observed`` are ([K,] T, d); all chains are pooled. Entries never
-    observed keep their ``previous`` value.
+    observed, and those ``fixed`` marks ((d,) bool, e.g. the floor's pseudo-observations),
+    keep their ``previous`` value.
     """
     d = observations.shape[-1]
     n = smoothed.mean.shape[-1]
@@ -174,30 +175,35 @@ def observation_variance_update(measure: MeasurementFunction, smoothed: Smoother
         usable = mask[rows] & torch.isfinite(expected)                       # behind a camera
         total += torch.where(usable, expected, 0.0).sum(0)
         counts += usable.sum(0)
-    updated = torch.where(counts > 0, total / counts.clamp_min(1), previous)
-    return updated.clamp_min(MIN_OBSERVATION_VARIANCE)
+    updated = torch.where(counts > 0, total / counts.clamp_min(1), previous).clamp_min(MIN_OBSERVATION_VARIANCE)
+    return updated if fixed is None else torch.where(torch.as_tensor(fixed, dtype=torch.bool), previous, updated)
 
 
 def maximise(measure: MeasurementFunction, smoothed: SmootherResult, observations: torch.Tensor,
              observed: torch.Tensor, previous: NoiseParameters, chunk_frames: int = 200,
-             real: torch.Tensor | None = None) -> NoiseParameters:
-    """One closed-form M-step (``real`` as in :func:`transition_covariance_update`)."""
+             real: torch.Tensor | None = None, fixed_observation: torch.Tensor | None = None) -> NoiseParameters:
+    """One closed-form M-step (``real`` as in :func:`transition_covariance_update`; the
+    ``fixed_observation`` entries of R keep their value)."""
     return NoiseParameters.create(
         smoothed.mean[..., 0, :], symmetrise(smoothed.covariance[..., 0, :, :]),
         transition_covariance_update(smoothed, real),
         observation_variance_update(measure, smoothed, observations, observed, previous.observation_variance,
-                                    chunk_frames))
+                                    chunk_frames, fixed_observation))
 
 
-def relative_parameter_change(old: NoiseParameters, new: NoiseParameters) -> float:
+def relative_parameter_change(old: NoiseParameters, new: NoiseParameters,
+                              fixed_observation: torch.Tensor | None = None) -> float:
     """The reference's convergence measure: mean of |new - old| / |old| over mu0, diag V0,
-    diag Q and diag R (entries with old = 0 are skipped)."""
+    diag Q and diag R (entries with old = 0, and the ``fixed_observation`` entries of R, which
+    are not learned, are skipped)."""
     def values(p: NoiseParameters) -> torch.Tensor:
         def diag(a: torch.Tensor) -> torch.Tensor:
             return torch.diagonal(a, dim1=-2, dim2=-1).reshape(-1)
 
-        return torch.cat([p.initial_mean.reshape(-1), diag(p.initial_covariance), diag(p.transition_covariance),
-                          p.observation_variance])
+        r = p.observation_variance
+        if fixed_observation is not None:
+            r = r[~torch.as_tensor(fixed_observation, dtype=torch.bool)]
+        return torch.cat([p.initial_mean.reshape(-1), diag(p.initial_covariance), diag(p.transition_covariance), r])
 
     old_values, new_values = values(old), values(new)
     keep = old_values != 0
@@ -206,7 +212,8 @@ def relative_parameter_change(old: NoiseParameters, new: NoiseParameters) -> flo
 
 def expectation_maximisation(measure: MeasurementFunction, observations: torch.Tensor, observed: torch.Tensor,
                              initial: NoiseParameters, options: EMOptions = EMOptions(),
-                             progress: EMProgress | None = None, real: torch.Tensor | None = None) -> EMResult:
+                             progress: EMProgress | None = None, real: torch.Tensor | None = None,
+                             fixed_observation: torch.Tensor | None = None) -> EMResult:
     """Learn mu0, V0, Q, R by EM, then smooth once more with them.
 
     Parameters
@@ -223,14 +230,18 @@ def expectation_maximisation(measure: MeasurementFunction, observations: torch.T
         Called after every M-step.
     real
         ([K,] T) bool, False on the padding frames of shorter chains.
+    fixed_observation
+        (d,) bool: entries of R that are not learned (they keep ``initial``'s value, e.g. the
+        floor's pseudo-observations, :mod:`recon.floor`).
     """
     with single_threaded():
-        return _expectation_maximisation(measure, observations, observed, initial, options, progress, real)
+        return _expectation_maximisation(measure, observations, observed, initial, options, progress, real,
+                                         fixed_observation)
 
 
 def _expectation_maximisation(measure: MeasurementFunction, observations: torch.Tensor, observed: torch.Tensor,
                               initial: NoiseParameters, options: EMOptions, progress: EMProgress | None,
-                              real: torch.Tensor | None) -> EMResult:
+                              real: torch.Tensor | None, fixed_observation: torch.Tensor | None) -> EMResult:
     started = time.perf_counter()
     y = torch.as_tensor(observations, dtype=torch.float64)
     mask = torch.as_tensor(observed, dtype=torch.bool)
@@ -240,8 +251,8 @@ def _expectation_maximisation(measure: MeasurementFunction, observations: torch.
     changes: list[float] = []
     converged = False
     for iteration in range(1, options.max_iterations + 1):
-        updated = maximise(measure, smoothed, y, mask, parameters, options.chunk_frames, real)
-        change = relative_parameter_change(parameters, updated)
+        updated = maximise(measure, smoothed, y, mask, parameters, options.chunk_frames, real, fixed_observation)
+        change = relative_parameter_change(parameters, updated, fixed_observation)
         parameters = updated
         smoothed = smooth(measure, y, mask, parameters)
         likelihoods.append(smoothed.log_likelihood)

@@ -19,7 +19,8 @@ The fit runs in three stages on one objective:
 3. every frame again from fresh starts on the now learned skeleton, keeping the better pose
    (frames fitted while the skeleton was wrong can sit in poor local minima);
 4. L-BFGS-B from there (the reference's ftol/gtol/maxls), which finishes the box-constrained
-   minimum; it also stops once the RMS error stalls.
+   minimum; it also stops once the RMS error stalls. This polish also keeps the skeleton's
+   floor markers (the feet) above the floor (:mod:`recon.floor`, ``LearningOptions.floor_px_per_mm``).
 """
 
 from __future__ import annotations
@@ -38,7 +39,9 @@ from threadpoolctl import threadpool_limits
 from lab.errors import InputDataError, NumericalError
 from recon.camera import CameraSet
 from recon.gauss_newton import ReprojectionProblem, Scales, levenberg_marquardt
+from recon.floor import FLOOR_HEIGHT_MM, FLOOR_PX_PER_MM, FloorConstraint
 from recon.initialise import initial_poses, neutral_rotations, typical_rotations
+from recon.kinematics import KinematicTree
 from recon.skeleton import Skeleton
 
 log = logging.getLogger(__name__)
@@ -107,6 +110,16 @@ class LearningOptions:
     initial_length_scale
         Factor on the typical skeleton the fit starts from (1: the typical proportions); for
         checking how much the optimum depends on its start.
+    floor_px_per_mm, floor_height_mm
+        The L-BFGS-B polish keeps the skeleton's floor markers (the feet) above the floor
+        ``z = floor_height_mm`` (arena frame, mm): it adds ``(floor_px_per_mm * d)**2`` per
+        labelled pose and floor marker to the sum of the label losses, ``d`` = how far the
+        marker is below the floor, mm (:mod:`recon.floor`): a foot 1 mm below costs as much as
+        a label 1 px off. With that weight the lowest feet of table_2's labelled poses reach
+        about as far below the floor as the triangulated labels themselves (5th percentile
+        about -3 mm); without the floor the fit puts them up to 19 mm below it, with the same
+        label error (``benchmarks/RESULTS.md``, "The floor"). None: no floor (the
+        specification's objective; also when the skeleton names no floor markers).
     """
 
     ftol: float = 2.0 ** -23
@@ -124,6 +137,8 @@ class LearningOptions:
     loss: str = "soft_l1"
     loss_scale_px: float = 10.0
     initial_length_scale: float = 1.0
+    floor_px_per_mm: float | None = FLOOR_PX_PER_MM
+    floor_height_mm: float = FLOOR_HEIGHT_MM
 
 
 @dataclass(frozen=True)
@@ -180,6 +195,8 @@ class LearnedSkeleton:
         Levenberg-Marquardt stages, then ``loss``'s mean in the L-BFGS-B polish.
     loss, loss_scale_px
         The polish's objective (``LearningOptions.loss``) and its scale, px.
+    floor_px_per_mm, floor_height_mm
+        The polish's floor (``LearningOptions``), px/mm and mm; ``floor_px_per_mm`` 0: none.
     """
 
     group_lengths: np.ndarray
@@ -199,6 +216,8 @@ class LearnedSkeleton:
     history: np.ndarray
     loss: str = "mse"
     loss_scale_px: float = 0.0
+    floor_px_per_mm: float = 0.0
+    floor_height_mm: float = 0.0
 
     def length_binding(self, tolerance_mm: float = 1e-3) -> np.ndarray:
         """(G,) int: -1 where a length sits on its lower bound, +1 on its upper, 0 inside."""
@@ -282,10 +301,13 @@ class _Objective:
     """Mean squared reprojection error (or its soft-L1 version) of the normalised vector and its
     exact autograd gradient."""
 
-    def __init__(self, problem: ReprojectionProblem, layout: _Layout, *, soft_l1_px: float = 0.0) -> None:
+    def __init__(self, problem: ReprojectionProblem, layout: _Layout, *, soft_l1_px: float = 0.0,
+                 floor: FloorConstraint | None = None) -> None:
         self.problem = problem
         self.layout = layout
         self.soft_l1_px = float(soft_l1_px)  # 0: mean squared error
+        self.floor = floor                     # None: no floor term (set for the polish)
+        self._tree = KinematicTree(problem.skeleton)
         self.mask = (problem.sqrt_w > 0)  # (F, M, C)
         self.count = int(self.mask.sum())
         self.evaluations = 0
@@ -299,12 +321,21 @@ class _Objective:
         """(F, M, C) squared pixel distance of every observation (0 where unobserved)."""
         return self.problem.residuals(*self.split(x)).square().sum(-1)
 
+    def floor_penalty(self, x: torch.Tensor, floor: FloorConstraint) -> torch.Tensor:
+        """Sum over the labelled poses and floor markers of ``g**2``, px^2 (``floor.sd_mm`` is
+        the depth below the floor, mm, that costs 1 px^2)."""
+        lengths, offsets, root, rotations = self.problem.decode(*self.split(x))
+        geometry = self._tree.forward(root, rotations, self._tree.bone_lengths(lengths))
+        return floor.penetration(self._tree.markers(geometry, offsets)).square().sum()
+
     def __call__(self, x_np: np.ndarray) -> tuple[float, np.ndarray]:
         self.evaluations += 1
         x = torch.tensor(x_np, dtype=F64, requires_grad=True)
         squared = self.squared_errors(x)
         f2 = self.soft_l1_px ** 2
         total = squared.sum() if f2 == 0 else (2 * f2 * (torch.sqrt(1 + squared / f2) - 1)).sum()
+        if self.floor is not None:
+            total = total + self.floor_penalty(x, self.floor)
         loss = total / self.count
         loss.backward()
         value = float(loss.detach())
@@ -375,6 +406,12 @@ def learn_skeleton(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarray, u
                          f"{options.loss_scale_px!r}")
     if not options.initial_length_scale > 0:
         raise ValueError(f"initial_length_scale must be > 0, got {options.initial_length_scale!r}")
+    if options.floor_px_per_mm is not None and not (math.isfinite(options.floor_px_per_mm)
+                                                    and options.floor_px_per_mm > 0):
+        raise ValueError(f"floor_px_per_mm must be a positive number or None, got {options.floor_px_per_mm!r}")
+    # g = min(0, z - height) / sd with sd = 1 / weight: the penalty (weight * depth)^2 is g^2 px^2
+    floor = None if options.floor_px_per_mm is None else FloorConstraint.create(
+        skeleton, options.floor_height_mm, 1.0 / options.floor_px_per_mm)
     typical = np.clip(skeleton.typical_lengths(species, weight_g) * options.initial_length_scale,
                       length_bounds[:, 0], length_bounds[:, 1])
     layout = _Layout(skeleton, uv.shape[0], offset_bounds)
@@ -503,6 +540,7 @@ def learn_skeleton(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarray, u
         x = restart_poses(x)
     if options.loss == "soft_l1":
         objective.soft_l1_px = options.loss_scale_px
+    objective.floor = floor
     final = lbfgsb("polish", x, options.max_iterations)
     for cycle in range(1, options.cycles):
         with threadpool_limits(limits=1, user_api="blas"):
@@ -521,4 +559,6 @@ def learn_skeleton(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarray, u
         rotations=rotations_t.numpy().copy(), errors=np.swapaxes(errors, 1, 2), camera_names=cameras.names,
         iterations=iterations, evaluations=objective.evaluations, wall_time_s=time.perf_counter() - started,
         converged=converged, message=str(final.message), history=np.array(history), loss=options.loss,
-        loss_scale_px=options.loss_scale_px if options.loss == "soft_l1" else 0.0)
+        loss_scale_px=options.loss_scale_px if options.loss == "soft_l1" else 0.0,
+        floor_px_per_mm=0.0 if floor is None else 1.0 / floor.sd_mm,
+        floor_height_mm=0.0 if floor is None else floor.height_mm)

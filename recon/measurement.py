@@ -4,7 +4,9 @@
 (:class:`~recon.latent.PoseSpace`), forward kinematics with the learned bone lengths and
 marker offsets, and the camera projection, to image positions in normalised pixel units
 ``u / (W/2) - 1``, ``v / (H/2) - 1`` (W, H each camera's image size). The observation
-vector of one frame is the flattened (camera, marker, xy) array, ``d = 2 C M`` entries.
+vector of one frame is the flattened (camera, marker, xy) array, ``d = 2 C M`` entries. A
+model with a floor (:mod:`recon.floor`) has K more entries after those, numbered ``d`` to
+``d + K - 1``: the floor markers' penetrations, pseudo-observed as 0.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import torch
 
 from recon.camera import CameraSet, CameraTensors
 from recon.compiled_measurement import CompiledMeasurement, MeasurementTables, compiled_measurement
+from recon.floor import FloorConstraint
 from recon.kinematics import KinematicTree, PoseGeometry
 from recon.latent import PoseSpace
 from recon.projection import project_torch
@@ -38,6 +41,8 @@ class MarkerObservationModel:
         (G,) mm.
     marker_offsets
         (M, 3) mm.
+    floor
+        The floor kept under the feet, or None.
     """
 
     space: PoseSpace
@@ -49,10 +54,11 @@ class MarkerObservationModel:
     _offsets: torch.Tensor
     _camera_tensors: CameraTensors
     _half_size: torch.Tensor
+    floor: FloorConstraint | None = None
 
     @classmethod
     def create(cls, space: PoseSpace, cameras: CameraSet, group_lengths: np.ndarray,
-               marker_offsets: np.ndarray) -> MarkerObservationModel:
+               marker_offsets: np.ndarray, floor: FloorConstraint | None = None) -> MarkerObservationModel:
         """Build the model.
 
         Parameters
@@ -63,6 +69,8 @@ class MarkerObservationModel:
             The cameras.
         group_lengths, marker_offsets
             (G,) and (M, 3) mm: the learned animal.
+        floor
+            Adds the floor markers' penetrations as entries ``d ...`` (see the module docstring).
         """
         skeleton = space.skeleton
         lengths = np.array(group_lengths, dtype=float)
@@ -77,7 +85,7 @@ class MarkerObservationModel:
         for a in (lengths, offsets):
             a.setflags(write=False)
         return cls(space, cameras, lengths, offsets, tree, tree.bone_lengths(torch.tensor(lengths, dtype=F64)),
-                   torch.tensor(offsets, dtype=F64), cameras.to_torch(F64), half)
+                   torch.tensor(offsets, dtype=F64), cameras.to_torch(F64), half, floor)
 
     # ------------------------------------------------------------------------------------
     @property
@@ -93,6 +101,16 @@ class MarkerObservationModel:
     def n_observations(self) -> int:
         c, m, k = self.observation_shape
         return c * m * k
+
+    @property
+    def n_floor(self) -> int:
+        """K, the floor entries (0 without a floor)."""
+        return 0 if self.floor is None else self.floor.n_markers
+
+    @property
+    def floor_entries(self) -> torch.Tensor:
+        """(K,) the floor entries' indices, ``d ... d + K - 1``."""
+        return torch.arange(self.n_observations, self.n_observations + self.n_floor)
 
     def normalise(self, uv_px: np.ndarray | torch.Tensor) -> torch.Tensor:
         """(..., C, M, 2) px -> normalised units ``u/(W/2) - 1``."""
@@ -124,14 +142,18 @@ class MarkerObservationModel:
         layout, and each entry's pixel-to-normalised scale."""
         C, M, _ = self.observation_shape
         entries = torch.as_tensor(entries, dtype=torch.long)
+        if bool(((entries < 0) | (entries >= self.n_observations + self.n_floor)).any()):
+            raise ValueError(f"observation entries must lie in [0, {self.n_observations + self.n_floor})")
+        projected = entries < self.n_observations
         camera, rest = entries // (2 * M), entries % (2 * M)
-        native = (rest // 2) * (2 * C) + camera * 2 + rest % 2
-        scale = (1.0 / self._half_size).reshape(-1)[camera * 2 + rest % 2]
-        return native, scale
+        native = torch.where(projected, (rest // 2) * (2 * C) + camera * 2 + rest % 2, entries)
+        scale = (1.0 / self._half_size).reshape(-1)[torch.where(projected, camera * 2 + rest % 2, 0)]
+        return native, torch.where(projected, scale, 1.0)
 
     def in_native_order(self, entries: torch.Tensor) -> torch.Tensor:
         """The same (camera, marker, xy) entries, reordered as the projection lays them out
-        (marker, camera, xy): with every entry kept, :meth:`selected` then needs no gather."""
+        (marker, camera, xy), floor entries last: with every entry kept, :meth:`selected` then
+        needs no gather."""
         entries = torch.as_tensor(entries, dtype=torch.long)
         native, _ = self._native_positions(entries)
         return entries[torch.argsort(native)]
@@ -142,11 +164,12 @@ class MarkerObservationModel:
         c = self.cameras
         return MeasurementTables.create(self.space, self._bone_lengths.numpy(), self.marker_offsets, c.rotation,
                                         c.translation_mm, c.focal_px, c.principal_point_px, c.distortion,
-                                        np.array([cam.image_size for cam in c], dtype=float))
+                                        np.array([cam.image_size for cam in c], dtype=float), self.floor)
 
     def compiled(self) -> CompiledMeasurement | None:
-        """The compiled ``h`` over every entry, in the native (marker, camera, xy) layout (also
-        the joint and rotation spreads of sigma points), or None without numba."""
+        """The compiled ``h`` over every entry, in the native (marker, camera, xy) layout and the
+        floor entries after them (also the joint and rotation spreads of sigma points), or None
+        without numba."""
         return compiled_measurement(self.compiled_tables, None)
 
     def selected(self, entries: torch.Tensor, *, compiled: bool = True):
@@ -155,8 +178,9 @@ class MarkerObservationModel:
         Parameters
         ----------
         entries
-            (k,) indices into the flattened (camera, marker, xy) observation vector (see
-            :meth:`in_native_order` for the cheapest order).
+            (k,) indices into the flattened (camera, marker, xy) observation vector, or floor
+            entries (:attr:`floor_entries`) after all of those (see :meth:`in_native_order` for
+            the cheapest order).
         compiled
             Use the numba kernel of :mod:`recon.compiled_measurement` when numba is present
             (no gradients; several times faster on the filter's 2n sigma points); else, or
@@ -168,17 +192,29 @@ class MarkerObservationModel:
             (N, n) states -> (N, k) the normalised positions of those entries.
         """
         native, scale = self._native_positions(entries)
-        identity = len(native) == self.n_observations and bool((native == torch.arange(len(native))).all())
+        width = self.n_observations + self.n_floor
+        identity = len(native) == width and bool((native == torch.arange(len(native))).all())
         if compiled:
             fast = compiled_measurement(self.compiled_tables, None if identity else native.numpy())
             if fast is not None:
                 return fast
+        projected = native < self.n_observations
+        n_projected = int(projected.sum())
+        if bool(projected[n_projected:].any()):
+            raise ValueError("the floor entries must come after the projected ones")
+        native_projected, scale = native[:n_projected], scale[:n_projected]
+        floor_rows = native[n_projected:] - self.n_observations
+        all_projected = n_projected == self.n_observations and bool(
+            (native_projected == torch.arange(n_projected)).all())
 
         def measure(z: torch.Tensor) -> torch.Tensor:
             _, markers = self.geometry(z)
             flat = project_torch(markers, self._camera_tensors).uv_px.reshape(z.shape[:-1] + (-1,))
-            if not identity:
-                flat = flat[..., native]
-            return torch.addcmul(torch.full((), -1.0, dtype=flat.dtype), flat, scale)
+            if not all_projected:
+                flat = flat[..., native_projected]
+            out = torch.addcmul(torch.full((), -1.0, dtype=flat.dtype), flat, scale)
+            if len(floor_rows) and self.floor is not None:
+                out = torch.cat([out, self.floor.penetration(markers)[..., floor_rows]], dim=-1)
+            return out
 
         return measure

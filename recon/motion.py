@@ -19,7 +19,9 @@ How a trajectory is made (all deterministic given the seed):
    joint angles of the reference's learned poses), left/right symmetrised.
 5. Poses are clipped into the joint limits, pushed through forward kinematics, and
    translated so the body point sits on the trajectory and the lowest supporting paw
-   touches the floor (z = 0).
+   touches the floor (z = 0), lifted further where that would put one of the skeleton's
+   floor markers (the feet, :mod:`recon.floor`) below it: with the ACM rodent's markers the
+   lowest foot marker, a point of the skin, is the one on the floor.
 """
 
 from __future__ import annotations
@@ -431,14 +433,17 @@ def simulate_motion(skeleton: Skeleton, *, n_frames: int, rate_hz: float, specie
         rot = torch.as_tensor(rotations[start:stop], dtype=torch.float64)
         geo = tree.forward(torch.zeros(stop - start, 3, dtype=torch.float64), rot, bone_lengths)
         j = geo.joints.numpy()
+        m = tree.markers(geo, offsets_t).numpy()
         paw_z = j[:, paw_joints, 2]
         supporting = np.where(stance[start:stop], paw_z, np.inf)
         floor = np.min(supporting, axis=1)
         floor = np.where(np.isfinite(floor), floor, paw_z.min(axis=1))
+        if len(skeleton.floor_markers):            # and no foot marker below the floor
+            floor = np.minimum(floor, m[:, skeleton.floor_markers, 2].min(axis=1))
         shift = np.concatenate([position[start:stop] - j[:, body_joint, :2], -floor[:, None]], axis=1)
         root[start:stop] = shift
         joints[start:stop] = j + shift[:, None, :]
-        markers[start:stop] = tree.markers(geo, offsets_t).numpy() + shift[:, None, :]
+        markers[start:stop] = m + shift[:, None, :]
         frames[start:stop] = geo.bone_frames.numpy()
     return SimulatedMotion(rate_hz=rate_hz, group_lengths=lengths, marker_offsets=offsets,
                            root_position=root, rotations=rotations, joints=joints, markers=markers,

@@ -17,6 +17,13 @@ Variants (acm-model.md section 6):
 ``surface``
     No skeleton: every marker triangulated from its confident detections (linear DLT).
 
+The floor: the temporal variants also keep the skeleton's floor markers (the feet) above the
+arena's floor, ``z = 0`` (:mod:`recon.floor`): one pseudo-observation per floor marker and
+frame, its penetration below the floor observed as 0 with a fixed variance. With one camera
+seeing a foot, the depth along its ray is otherwise free within the joint limits and the
+smoother can put the foot under the table (``ReconstructionOptions.floor_sd_mm``; None turns
+it off, acm-model.md section 6 as written).
+
 Recordings are processed in segments (``segment_frames`` each, overlapping by
 ``overlap_frames`` on both sides; each segment keeps the frames it owns, away from its
 edges), so memory stays bounded and a segment that fails is reported without losing the
@@ -48,6 +55,7 @@ from lab.errors import InputDataError, LabError
 from recon.camera import CameraSet
 from recon.detection_stretches import DetectionStretches, InMemoryDetections, confident, count_confident
 from recon.em import EMOptions, expectation_maximisation
+from recon.floor import FLOOR_HEIGHT_MM, FLOOR_SD_MM, FloorConstraint
 from recon.latent import PoseSpace
 from recon.measurement import MarkerObservationModel
 from recon.posefit import PoseFitOptions, fit_poses
@@ -105,6 +113,12 @@ class ReconstructionOptions:
         smoothed posterior (:mod:`recon.posterior_linearisation`), which removes the
         unscented update's bias where the prediction is wide; ``"unscented"`` reports the
         unscented pass itself (acm-model.md section 6 as written).
+    floor_sd_mm, floor_height_mm
+        The temporal variants keep the skeleton's floor markers (the feet) above the floor
+        ``z = floor_height_mm`` (arena frame, mm) with one pseudo-observation per floor
+        marker and frame, ``min(0, z - floor_height_mm) / floor_sd_mm`` observed as 0 with
+        unit variance (:mod:`recon.floor`; not learned by EM). None: no floor (acm-model.md
+        section 6 as written; also when the skeleton names no floor markers).
     """
 
     variant: Variant = "acm"
@@ -118,6 +132,8 @@ class ReconstructionOptions:
     uncertainty_chunk: int = 250
     final_pass: FinalPass = "linearised"
     workers: int = 1
+    floor_sd_mm: float | None = FLOOR_SD_MM
+    floor_height_mm: float = FLOOR_HEIGHT_MM
 
     def __post_init__(self) -> None:
         if self.final_pass not in FINAL_PASSES:
@@ -128,6 +144,10 @@ class ReconstructionOptions:
             raise ValueError("segment_frames must be >= 2 and overlap_frames >= 0")
         if self.workers < 1:
             raise ValueError(f"workers must be >= 1; got {self.workers!r}")
+        if self.floor_sd_mm is not None and not (math.isfinite(self.floor_sd_mm) and self.floor_sd_mm > 0):
+            raise ValueError(f"floor_sd_mm must be a positive number of mm or None; got {self.floor_sd_mm!r}")
+        if not math.isfinite(self.floor_height_mm):
+            raise ValueError(f"floor_height_mm must be finite; got {self.floor_height_mm!r}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -295,11 +315,12 @@ class _SegmentProblem:
     """The data of one segment and the model of the variant."""
 
     def __init__(self, skeleton: Skeleton, cameras: CameraSet, uv: np.ndarray, valid: np.ndarray,
-                 group_lengths: np.ndarray, marker_offsets: np.ndarray, variant: str) -> None:
+                 group_lengths: np.ndarray, marker_offsets: np.ndarray, variant: str,
+                 floor: FloorConstraint | None = None) -> None:
         self.skeleton, self.cameras, self.variant = skeleton, cameras, variant
         self.limits = variant_limits(skeleton, variant)
         self.space = PoseSpace.create(skeleton, self.limits)
-        self.model = MarkerObservationModel.create(self.space, cameras, group_lengths, marker_offsets)
+        self.model = MarkerObservationModel.create(self.space, cameras, group_lengths, marker_offsets, floor)
         self.uv, self.valid = uv, valid
         self.group_lengths, self.marker_offsets = group_lengths, marker_offsets
 
@@ -363,8 +384,14 @@ def _temporal_segment(problem: _SegmentProblem, owned: slice, options: Reconstru
     keep_index = model.in_native_order(torch.nonzero(keep)[:, 0])     # the projection's own layout
     y_frames, observed_frames = y_frames[:, keep_index], observed_frames[:, keep_index]
     d = len(keep_index)
+    # the floor's pseudo-observations (0, unit variance, not learned) after the detections
+    n_floor = model.n_floor
+    y_frames = torch.cat([y_frames, torch.zeros(T, n_floor, dtype=F64)], 1)
+    observed_frames = torch.cat([observed_frames, torch.ones(T, n_floor, dtype=torch.bool)], 1)
+    fixed = torch.arange(d + n_floor) >= d
+    d += n_floor
 
-    measure = model.selected(keep_index)
+    measure = model.selected(torch.cat([keep_index, model.floor_entries]))
 
     # chains smoothed side by side (shared Q and R, each its own prior), padded to one length
     chains = plan_chains(T, options.chain_frames, options.chain_overlap)
@@ -377,13 +404,16 @@ def _temporal_segment(problem: _SegmentProblem, owned: slice, options: Reconstru
         y[k, :p1 - p0], observed[k, :p1 - p0], real[k, :p1 - p0] = y_frames[p0:p1], observed_frames[p0:p1], True
     mu0 = torch.stack([_initial_state(problem, slice(p0, p1)) for _, _, p0, p1 in chains])
     initial = NoiseParameters.isotropic(mu0, d, options.initial_variance)
+    initial = NoiseParameters.create(initial.initial_mean, initial.initial_covariance,
+                                     initial.transition_covariance,
+                                     torch.where(fixed, 1.0, initial.observation_variance))
 
     def em_progress(iteration: int, ll: float, change: float) -> None:
         if progress is not None:
             progress("EM", iteration, options.em.max_iterations)
 
     with torch.no_grad():
-        result = expectation_maximisation(measure, y, observed, initial, options.em, em_progress, real)
+        result = expectation_maximisation(measure, y, observed, initial, options.em, em_progress, real, fixed)
         smoothed = result.smoothed
         if options.final_pass == "linearised":
             if progress is not None:
@@ -397,7 +427,7 @@ def _temporal_segment(problem: _SegmentProblem, owned: slice, options: Reconstru
         covariance[s0:s1] = smoothed.covariance[k, 1 + s0 - p0:1 + s1 - p0]
     out = _finish(problem, owned, mean, covariance, options)
     full_r = torch.full((model.n_observations,), options.initial_variance, dtype=F64)
-    full_r[keep_index] = result.parameters.observation_variance
+    full_r[keep_index] = result.parameters.observation_variance[:d - n_floor]
     noise = NoiseParameters.create(result.parameters.initial_mean[0], result.parameters.initial_covariance[0],
                                    result.parameters.transition_covariance, full_r)
     out.update(noise=noise, observed_dimensions=keep.numpy(), log_likelihood=result.log_likelihood,
@@ -494,8 +524,11 @@ def reconstruct_segment(job: SegmentJob, progress: ReconstructionProgress | None
     owned = slice(job.start - job.processed_start, job.stop - job.processed_start)
     d = 2 * len(job.cameras) * job.skeleton.n_markers
     try:
+        floor = None
+        if options.variant in TEMPORAL_VARIANTS and options.floor_sd_mm is not None:
+            floor = FloorConstraint.create(job.skeleton, options.floor_height_mm, options.floor_sd_mm)
         problem = _SegmentProblem(job.skeleton, job.cameras, job.uv, job.valid, job.group_lengths,
-                                  job.marker_offsets, options.variant)
+                                  job.marker_offsets, options.variant, floor)
         if options.variant in TEMPORAL_VARIANTS:
             parts = _temporal_segment(problem, owned, options, progress)
         elif options.variant == "surface":

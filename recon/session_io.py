@@ -166,6 +166,7 @@ def write_learned_skeleton(session: Session, name: str, skeleton: Skeleton, lear
                              "evaluations": learned.evaluations, "wall_time_s": learned.wall_time_s,
                              "converged": learned.converged, "message": learned.message,
                              "loss": learned.loss, "loss_scale_px": learned.loss_scale_px,
+                             "floor_px_per_mm": learned.floor_px_per_mm, "floor_height_mm": learned.floor_height_mm,
                              "labels": overall.count, "mean_px": overall.mean, "median_px": overall.median,
                              "rmse_px": overall.rmse, "p95_px": overall.p95,
                              "ensemble_members": 0 if ensemble is None else ensemble.members,

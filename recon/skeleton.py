@@ -5,7 +5,10 @@ A skeleton definition is a TOML file (the built-in one is
 
 ``[skeleton]``
     ``name``, ``description``, ``root`` (the root joint; its position is the root
-    translation of a pose) and ``species`` (the species its allometry covers).
+    translation of a pose), ``species`` (the species its allometry covers) and
+    ``floor_markers`` (optional: the markers that never go below the floor, i.e. the
+    feet; skeleton learning and the smoother keep them above it, see
+    :mod:`recon.floor`).
 ``[[bones]]``
     In state order. ``name``, ``parent`` and ``child`` joints, ``length`` (a length
     group name: bones of one group share one learned length), ``free`` (the moving
@@ -74,6 +77,7 @@ class SkeletonInfo(_Strict):
     description: str = ""
     root: Name
     species: list[Name] = Field(default_factory=list)
+    floor_markers: list[Name] = Field(default_factory=list)
 
 
 class BoneSpec(_Strict):
@@ -229,6 +233,9 @@ class Skeleton:
         not free: they follow the original's, x negated).
     marker_aliases
         Alias -> marker name.
+    floor_markers
+        (K,) indices of the markers that never go below the floor (the feet): the
+        ``[skeleton]`` table's ``floor_markers`` names, in that order.
     typical_mm, reference_weight_g
         Typical length per group (G,) for an animal of the reference weight.
     allometry, sd_factor
@@ -261,6 +268,7 @@ class Skeleton:
     mirror_marker: np.ndarray
     marker_is_mirror: np.ndarray
     marker_aliases: dict[str, str]
+    floor_markers: np.ndarray
     typical_mm: np.ndarray
     reference_weight_g: float
     allometry: dict[str, dict[str, tuple[str, float, float]]]
@@ -626,6 +634,14 @@ def _build(spec: SkeletonFile, source: str, text: str) -> Skeleton:
                 raise fail(f"{where}.aliases", f"alias '{alias}' is already used")
             aliases[alias] = m.name
 
+    floor_markers = []
+    for k, name in enumerate(spec.skeleton.floor_markers):
+        if name not in marker_index:
+            raise fail(f"skeleton.floor_markers[{k}]", f"unknown marker '{name}'")
+        if marker_index[name] in floor_markers:
+            raise fail(f"skeleton.floor_markers[{k}]", f"marker '{name}' is listed twice")
+        floor_markers.append(marker_index[name])
+
     skeleton = Skeleton(
         name=spec.skeleton.name,
         description=spec.skeleton.description,
@@ -651,6 +667,7 @@ def _build(spec: SkeletonFile, source: str, text: str) -> Skeleton:
         mirror_marker=mirror_marker,
         marker_is_mirror=np.array([m.mirror is not None for m in markers], dtype=bool),
         marker_aliases=aliases,
+        floor_markers=np.array(floor_markers, dtype=np.int64),
         typical_mm=np.array([typical[g] for g in groups]),
         reference_weight_g=spec.lengths.reference_weight_g,
         allometry=allometry,
@@ -663,7 +680,7 @@ def _build(spec: SkeletonFile, source: str, text: str) -> Skeleton:
                 skeleton.marker_joint, skeleton.marker_bone, skeleton.marker_offset_bounds,
                 skeleton.marker_offset_bounds_heavy, skeleton.marker_heavy_weight_g,
                 skeleton.mirror_bone, skeleton.mirror_joint, skeleton.mirror_marker,
-                skeleton.marker_is_mirror, skeleton.typical_mm):
+                skeleton.marker_is_mirror, skeleton.floor_markers, skeleton.typical_mm):
         arr.setflags(write=False)
     log.debug("skeleton %s: %d joints, %d bones, %d free components, %d markers", skeleton.name,
               skeleton.n_joints, skeleton.n_bones, skeleton.n_free, skeleton.n_markers)

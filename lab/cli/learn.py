@@ -12,6 +12,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from lab.cli import console as consoles
+from recon.floor import FLOOR_HEIGHT_MM, FLOOR_PX_PER_MM
 
 
 def learn_skeleton(
@@ -32,6 +33,15 @@ def learn_skeleton(
                     ] = "soft_l1",
     loss_scale_px: Annotated[float, typer.Option("--loss-scale-px", min=0.01,
                                                  help="Scale of --loss soft_l1, px.")] = 10.0,
+    floor_px_per_mm: Annotated[float, typer.Option("--floor-px-per-mm", min=0.0,
+                                                   help="Keep the skeleton's floor markers (the feet) of the "
+                                                        "labelled poses above the floor, arena z = "
+                                                        "--floor-height-mm: each mm below it costs as much as "
+                                                        "this many px of label error. 0: no floor.")
+                               ] = FLOOR_PX_PER_MM,
+    floor_height_mm: Annotated[float, typer.Option("--floor-height-mm",
+                                                   help="Height of the floor in the arena frame, mm.")
+                               ] = FLOOR_HEIGHT_MM,
     ensemble: Annotated[int, typer.Option("--ensemble", min=0,
                                           help="Also learn K skeletons on bootstrap resamples of the labelled "
                                                "frames (K more fits); lab reconstruct then includes the "
@@ -65,7 +75,9 @@ def learn_skeleton(
         run, learned, definition = learn_session_skeleton(
             session, labels_run=labels, calibration_run=calibration, name=name, overwrite=overwrite,
             skeleton_override=skeleton,
-            options=LearningOptions(max_iterations=max_iterations, loss=loss, loss_scale_px=loss_scale_px),
+            options=LearningOptions(max_iterations=max_iterations, loss=loss, loss_scale_px=loss_scale_px,
+                                    floor_px_per_mm=floor_px_per_mm if floor_px_per_mm > 0 else None,
+                                    floor_height_mm=floor_height_mm),
             progress=progress, ensemble_members=ensemble, ensemble_seed=ensemble_seed,
             member_progress=member_progress)
     _report(run, learned, definition)
@@ -90,9 +102,11 @@ def _report_ensemble(session: Path, run: str, skeleton, learned, wall_s: float) 
 
 
 def _objective(learned) -> str:
-    if learned.loss == "soft_l1":
-        return f"soft-L1 polish, scale {learned.loss_scale_px:g} px"
-    return "mean squared error"
+    text = f"soft-L1 polish, scale {learned.loss_scale_px:g} px" if learned.loss == "soft_l1" \
+        else "mean squared error"
+    if learned.floor_px_per_mm > 0:
+        text += f", feet above z = {learned.floor_height_mm:g} mm ({learned.floor_px_per_mm:g} px per mm below)"
+    return text
 
 
 def _report(run: str, learned, skeleton) -> None:

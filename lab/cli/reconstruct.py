@@ -11,6 +11,7 @@ import typer
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from lab.cli import console as consoles
+from recon.floor import FLOOR_HEIGHT_MM, FLOOR_SD_MM
 
 
 class Variant(str, Enum):
@@ -72,6 +73,14 @@ def reconstruct(
                                               "this many processes: faster on a long recording and a machine "
                                               "with cores to spare; memory grows with each worker. The results "
                                               "are the same up to round-off.")] = 1,
+    floor_sd_mm: Annotated[float, typer.Option("--floor-sd-mm", min=0.0,
+                                               help="acm, temporal: keep the skeleton's floor markers (the feet) "
+                                                    "above the floor, arena z = --floor-height-mm; a foot this "
+                                                    "many mm below it costs as much as a marker one learned SD "
+                                                    "off its detection. 0: no floor.")] = FLOOR_SD_MM,
+    floor_height_mm: Annotated[float, typer.Option("--floor-height-mm",
+                                                   help="Height of the floor in the arena frame, mm.")
+                               ] = FLOOR_HEIGHT_MM,
     name: Annotated[str | None, typer.Option("--name", help="Reconstruction run to write (default: the "
                                                 "variant's name).")] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing run.")] = False,
@@ -92,7 +101,9 @@ def reconstruct(
     options = ReconstructionOptions(variant=variant.value, confidence_threshold=threshold,
                                     em=EMOptions(stop=stop_rule.value, max_iterations=max_iterations),
                                     segment_frames=segment_frames, chain_frames=chain_frames,
-                                    final_pass=final_pass.value, workers=workers)
+                                    final_pass=final_pass.value, workers=workers,
+                                    floor_sd_mm=floor_sd_mm if floor_sd_mm > 0 else None,
+                                    floor_height_mm=floor_height_mm)
     err = consoles.stderr()
     with Progress(TextColumn("{task.description}"), BarColumn(bar_width=None), TimeElapsedColumn(), console=err,
                   transient=True) as bar:

@@ -87,7 +87,8 @@ def learn_session_skeleton(session_path: str | os.PathLike[str], *, labels_run: 
     parameters = {"labels": labels_path, "calibration": calibration_path, "name": name,
                   "species": animal.species, "weight_g": animal.weight_g,
                   "max_iterations": options.max_iterations, "loss": learned.loss,
-                  "loss_scale_px": learned.loss_scale_px, "ensemble_members": int(ensemble_members),
+                  "loss_scale_px": learned.loss_scale_px, "floor_px_per_mm": learned.floor_px_per_mm,
+                  "floor_height_mm": learned.floor_height_mm, "ensemble_members": int(ensemble_members),
                   "ensemble_seed": int(ensemble_seed)}
     with Session.open(path, "r+") as session:
         with session.step("learn-skeleton", parameters) as step:

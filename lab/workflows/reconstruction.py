@@ -402,6 +402,9 @@ def reconstruct_session(session_path: str | os.PathLike[str], *, detections_run:
     members = len(lengths)
     uncertainty = (POOLED_UNCERTAINTY.format(members=members) if members > 1 else UNCERTAINTY) if temporal \
         else NO_UNCERTAINTY
+    floored = temporal and options.floor_sd_mm is not None and len(skeleton.floor_markers) > 0
+    floor_markers = [skeleton.marker_names[m] for m in skeleton.floor_markers] if floored else []
+    floor_sd_mm = float(options.floor_sd_mm) if floored and options.floor_sd_mm is not None else 0.0
     first, last = int(inputs.frames[0]), int(inputs.frames[-1])
     parameters = {"detections": detections_path, "skeleton": skeleton_path, "calibration": calibration_path,
                   "name": name, "variant": options.variant, "start": first, "stop": last + 1, "step": int(step),
@@ -409,7 +412,8 @@ def reconstruct_session(session_path: str | os.PathLike[str], *, detections_run:
                   "max_iterations": options.em.max_iterations, "segment_frames": options.segment_frames,
                   "overlap_frames": options.overlap_frames, "chain_frames": options.chain_frames,
                   "chain_overlap": options.chain_overlap, "skeleton_members": members, "workers": options.workers,
-                  "final_pass": options.final_pass if temporal else PER_FRAME_NONE}
+                  "final_pass": options.final_pass if temporal else PER_FRAME_NONE,
+                  "floor_sd_mm": floor_sd_mm, "floor_height_mm": options.floor_height_mm}
     log.info("reconstructing %d frames (%d to %d, step %d) of %s with the %s variant in %d segment(s)",
              len(inputs.frames), first, last, step, detections_path, options.variant, len(plan))
     began = time.perf_counter()
@@ -451,6 +455,8 @@ def reconstruct_session(session_path: str | os.PathLike[str], *, detections_run:
                     "chain_overlap": options.chain_overlap, "initial_variance": options.initial_variance,
                     "final_pass": FINAL_PASSES_DESCRIBED[options.final_pass] if temporal
                     else PER_FRAME_NONE,
+                    "floor_sd_mm": floor_sd_mm, "floor_height_mm": options.floor_height_mm,
+                    "floor_markers": floor_markers,
                     "uncertainty": uncertainty, "skeleton_members": members, "wall_time_s": wall,
                     "failed_segments": len(failed), "skeleton": skeleton.name,
                     "state_names": space.state_names(), "joint_names": list(skeleton.joint_names),

@@ -506,3 +506,26 @@ def test_a_run_that_changes_while_it_is_read_is_refused(session: Path) -> None:
             shifted.read(4, 9)
         with pytest.raises(ValueError, match="evenly spaced"):
             _StoredDetections(s, "sim", np.array([0, 1, 3]), d.frames[[0, 1, 3]], plan)
+
+
+def test_the_floor_is_on_by_default_recorded_and_selectable(session: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """By default the feet are kept above arena z = 0 (recorded with the run); a raised floor
+    lifts them onto it; --floor-sd-mm 0 turns it off; a bad value exits 2 without a traceback."""
+    common = ["-q", "reconstruct", str(session), "--stop", "40", "--max-iterations", "10"]
+    assert run(common + ["--name", "floor"]) == 0
+    assert run(common + ["--name", "raised", "--floor-height-mm", "8", "--floor-sd-mm", "0.5"]) == 0
+    assert run(common + ["--name", "free", "--floor-sd-mm", "0"]) == 0
+    skeleton = load_skeleton("acm-rodent")
+    feet = list(skeleton.floor_markers)
+    with Session.open(session) as s:
+        attrs = {name: s.read_attrs(f"/reconstruction/{name}") for name in ("floor", "raised", "free")}
+        runs = {name: read_reconstruction(s, name) for name in ("floor", "raised", "free")}
+    assert float(attrs["floor"]["floor_sd_mm"]) == 3.0 and float(attrs["floor"]["floor_height_mm"]) == 0.0
+    assert list(attrs["floor"]["floor_markers"]) == [skeleton.marker_names[m] for m in feet]
+    assert float(attrs["free"]["floor_sd_mm"]) == 0.0 and len(attrs["free"]["floor_markers"]) == 0
+    lowest = {name: r.markers[:, feet, 2].min(axis=1) for name, r in runs.items()}
+    assert np.median(lowest["free"]) < 3.0 and np.median(lowest["floor"]) < 3.0   # the true floor: z = 0
+    assert np.median(lowest["raised"]) > 6.0
+    capsys.readouterr()
+    assert run(["reconstruct", str(session), "--floor-sd-mm", "-1", "--name", "bad"]) == 2
+    assert "Traceback" not in capsys.readouterr().err

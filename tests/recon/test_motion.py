@@ -66,7 +66,11 @@ def test_paws_support_the_body_on_the_floor(rodent: Skeleton, rat) -> None:
     tips = [rodent.joint_index(j) for j in ("finger_002_L", "finger_002_R", "toe_002_L", "toe_002_R")]
     z = rat.joints[:, tips, 2]
     supporting = np.where(rat.stance, z, np.inf).min(axis=1)
-    np.testing.assert_allclose(supporting, 0.0, atol=1e-9)  # the lowest supporting paw is on the floor
+    feet = rat.markers[:, rodent.floor_markers, 2].min(axis=1)
+    # the lowest foot marker (a point of the skin) is on the floor, the supporting paw's tip
+    # joint just above it
+    np.testing.assert_allclose(feet, 0.0, atol=1e-9)
+    assert np.all(supporting >= -1e-9) and np.percentile(supporting, 95) < 12.0
     hind_toe = rodent.joint_index("toe_002_L")
     walking = rat.behaviour == BEHAVIOURS.index("walk")
     stance = rat.stance[:, PAWS.index("hind_L")]
