@@ -1,7 +1,7 @@
 """Pose reconstruction: speed of the ACM smoother, accuracy of the five variants, real-rig figures.
 
 Run:
-  .venv/bin/python benchmarks/bench_reconstruction.py speed      [--frames 1000 --repeats 3]
+  .venv/bin/python benchmarks/bench_reconstruction.py speed      [--frames 1000 --repeats 3] [--floors default none]
                                                                  [--final-passes linearised]
   .venv/bin/python benchmarks/bench_reconstruction.py accuracy   [--frames 600 --seeds 3 --step 1]
   .venv/bin/python benchmarks/bench_reconstruction.py real       [--variants acm naive]
@@ -143,7 +143,7 @@ def _e_steps(variant: str, iterations: int, final_pass: str) -> int:
 
 
 def _speed_one(frames: int, chain_frames: int, chain_overlap: int, profile: bool,
-               final_pass: str = "linearised") -> dict:
+               final_pass: str = "linearised", floor: str = "default") -> dict:
     import torch
 
     from recon.em import EMOptions
@@ -155,7 +155,8 @@ def _speed_one(frames: int, chain_frames: int, chain_overlap: int, profile: bool
         cameras, det, truth = _load_sim(path)
     skeleton = load_skeleton("acm-rodent")
     options = ReconstructionOptions(variant="acm", chain_frames=chain_frames, chain_overlap=chain_overlap,
-                                    em=EMOptions(), final_pass=final_pass)
+                                    em=EMOptions(), final_pass=final_pass,
+                                    **({} if floor == "default" else {"floor_sd_mm": None}))
     profiler = cProfile.Profile() if profile else None
     started = time.perf_counter()
     if profiler:
@@ -169,7 +170,7 @@ def _speed_one(frames: int, chain_frames: int, chain_overlap: int, profile: bool
     e_steps = _e_steps("acm", seg.iterations, final_pass)
     error = np.linalg.norm(result.joints - truth["joints"], axis=-1)
     out = {"frames": frames, "chain_frames": chain_frames, "chain_overlap": chain_overlap, "final_pass": final_pass,
-           "wall_s": wall, "em_iterations": seg.iterations,
+           "floor": floor, "wall_s": wall, "em_iterations": seg.iterations,
            "e_steps": e_steps, "em_wall_s": wall,
            "ms_per_step_iteration": wall / (frames * e_steps) * 1e3,
            "joint_error_median_mm": float(np.median(error)),
@@ -198,26 +199,31 @@ def _speed_one(frames: int, chain_frames: int, chain_overlap: int, profile: bool
 def speed(args: argparse.Namespace) -> None:
     runs = []
     for r in range(args.repeats):
-        spec = json.dumps({"frames": args.frames, "chain_frames": args.chain_frames,
-                           "chain_overlap": args.chain_overlap, "profile": r == 0,
-                           "final_pass": args.final_passes[0]})
-        done = subprocess.run([sys.executable, __file__, "one-speed", spec], capture_output=True, text=True, check=False)
-        if done.returncode != 0:
-            print(done.stderr[-3000:])
-            raise SystemExit(1)
-        runs.append(json.loads(done.stdout.strip().splitlines()[-1]))
-    profile = runs[0].pop("profile")
+        for floor in args.floors:                    # interleaved, so that both see the same machine
+            spec = json.dumps({"frames": args.frames, "chain_frames": args.chain_frames,
+                               "chain_overlap": args.chain_overlap, "profile": r == 0,
+                               "final_pass": args.final_passes[0], "floor": floor})
+            done = subprocess.run([sys.executable, __file__, "one-speed", spec], capture_output=True, text=True,
+                                  check=False)
+            if done.returncode != 0:
+                print(done.stderr[-3000:])
+                raise SystemExit(1)
+            runs.append(json.loads(done.stdout.strip().splitlines()[-1]))
+    profiles = {run["floor"]: run.pop("profile") for run in runs if "profile" in run}
     for run in runs:
         print(json.dumps(run))
-    wall = statistics.median(r["wall_s"] for r in runs)
-    per = statistics.median(r["ms_per_step_iteration"] for r in runs)
-    print(f"median of {len(runs)}: {wall:.1f} s for {args.frames} frames, {per:.3f} ms per step-iteration "
-          f"(against the reference's 74 ms, measured on the Xeon of 2026-12-15: {74 / per:.0f}x; compare "
-          f"machines with the in-run baseline below); peak RSS "
-          f"{statistics.median(r['peak_rss_mb'] for r in runs):.0f} MB")
-    print(f"baseline in the same run: textbook update with explicit S^-1: "
-          f"{runs[0]['reference_update_ms_per_step']:.2f} ms per step (update only)")
-    print(profile)
+    for floor in args.floors:
+        mine = [r for r in runs if r["floor"] == floor]
+        wall = statistics.median(r["wall_s"] for r in mine)
+        per = statistics.median(r["ms_per_step_iteration"] for r in mine)
+        print(f"floor {floor}: median of {len(mine)}: {wall:.1f} s for {args.frames} frames, {per:.3f} ms per "
+              f"step-iteration (against the reference's 74 ms, measured on the Xeon of 2026-12-15: {74 / per:.0f}x; "
+              f"compare machines with the in-run baseline below); peak RSS "
+              f"{statistics.median(r['peak_rss_mb'] for r in mine):.0f} MB; baseline in the same run: textbook "
+              f"update with explicit S^-1: {mine[0]['reference_update_ms_per_step']:.2f} ms per step (update only)")
+    for floor, profile in profiles.items():
+        print(f"profile (floor {floor}):")
+        print(profile)
 
 
 # ------------------------------------------------------------------------------------- accuracy
@@ -568,13 +574,15 @@ def main() -> None:
     parser.add_argument("--chain-overlap", type=int, default=30)
     parser.add_argument("--variants", nargs="+", default=None,
                         help="real (default acm naive), accuracy (default all): the variants to run")
+    parser.add_argument("--floors", nargs="+", default=["default"], choices=("default", "none"),
+                        help="speed: with the default floor and/or without it (interleaved)")
     parser.add_argument("--final-passes", nargs="+", default=["linearised", "unscented"],
                         help="real: the temporal variants' final passes to run; speed: the first is timed")
     args = parser.parse_args()
     if args.mode == "one-speed":
         spec = json.loads(args.spec)
         print(json.dumps(_speed_one(spec["frames"], spec["chain_frames"], spec["chain_overlap"], spec["profile"],
-                                    spec["final_pass"])))
+                                    spec["final_pass"], spec.get("floor", "default"))))
     elif args.mode == "one-accuracy":
         spec = json.loads(args.spec)
         for row in _accuracy_one(spec["frames"], spec["seed"], spec["step"], tuple(spec["variants"])):

@@ -113,7 +113,7 @@ def _project(full, frame, joint, marker_joint, marker_bone, marker_offsets, rota
         slot = floor_slot[m]
         if slot >= 0:                              # a floor marker: its penetration min(0, z - h) / sd
             below = pz - floor_height[slot]
-            full[n_markers * n_cameras * 2 + slot] = below * floor_inverse_sd[slot] if below < 0.0 else 0.0
+            full[n_markers * n_cameras * 2 + slot] = 0.0 if below >= 0.0 else below * floor_inverse_sd[slot]  # NaN stays
         for cam in range(n_cameras):
             xc = rotation[cam, 0, 0] * px + rotation[cam, 0, 1] * py + rotation[cam, 0, 2] * pz + translation[cam, 0]
             yc = rotation[cam, 1, 0] * px + rotation[cam, 1, 1] * py + rotation[cam, 1, 2] * pz + translation[cam, 1]

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -87,13 +88,20 @@ class FloorConstraint:
 
     @property
     def n_markers(self) -> int:
+        """K, the floor markers."""
         return len(self.markers)
+
+    @cached_property
+    def _index(self) -> torch.Tensor:
+        import torch
+
+        return torch.tensor(self.markers)
 
     def penetration(self, markers_mm: torch.Tensor) -> torch.Tensor:
         """``g``: (..., M, 3) marker positions, mm, arena frame -> (..., K) ``min(0, z - height) / sd``."""
         import torch
 
-        z = markers_mm[..., torch.tensor(self.markers), 2]
+        z = markers_mm[..., self._index, 2]
         return torch.clamp(z - self.height_mm, max=0.0) / self.sd_mm
 
     def marker_slots(self, n_markers: int) -> np.ndarray:

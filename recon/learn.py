@@ -118,8 +118,10 @@ class LearningOptions:
         a label 1 px off. With that weight the lowest feet of table_2's labelled poses reach
         about as far below the floor as the triangulated labels themselves (5th percentile
         about -3 mm); without the floor the fit puts them up to 19 mm below it, with the same
-        label error (``benchmarks/RESULTS.md``, "The floor"). None: no floor (the
-        specification's objective; also when the skeleton names no floor markers).
+        label error (``benchmarks/RESULTS.md``, "The floor"). The polish's objective, its
+        history and its stall rule include this term; the fresh starts between the polishes
+        compare poses by their label error alone. None: no floor (the specification's
+        objective; also when the skeleton names no floor markers).
     """
 
     ftol: float = 2.0 ** -23
@@ -560,5 +562,5 @@ def learn_skeleton(skeleton: Skeleton, cameras: CameraSet, frames: np.ndarray, u
         iterations=iterations, evaluations=objective.evaluations, wall_time_s=time.perf_counter() - started,
         converged=converged, message=str(final.message), history=np.array(history), loss=options.loss,
         loss_scale_px=options.loss_scale_px if options.loss == "soft_l1" else 0.0,
-        floor_px_per_mm=0.0 if floor is None else 1.0 / floor.sd_mm,
+        floor_px_per_mm=0.0 if floor is None else float(options.floor_px_per_mm or 0.0),
         floor_height_mm=0.0 if floor is None else floor.height_mm)

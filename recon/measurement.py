@@ -192,16 +192,16 @@ class MarkerObservationModel:
             (N, n) states -> (N, k) the normalised positions of those entries.
         """
         native, scale = self._native_positions(entries)
+        projected = native < self.n_observations
+        n_projected = int(projected.sum())
+        if bool(projected[n_projected:].any()):
+            raise ValueError("the floor entries must come after the projected ones")
         width = self.n_observations + self.n_floor
         identity = len(native) == width and bool((native == torch.arange(len(native))).all())
         if compiled:
             fast = compiled_measurement(self.compiled_tables, None if identity else native.numpy())
             if fast is not None:
                 return fast
-        projected = native < self.n_observations
-        n_projected = int(projected.sum())
-        if bool(projected[n_projected:].any()):
-            raise ValueError("the floor entries must come after the projected ones")
         native_projected, scale = native[:n_projected], scale[:n_projected]
         floor_rows = native[n_projected:] - self.n_observations
         all_projected = n_projected == self.n_observations and bool(

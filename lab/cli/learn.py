@@ -56,6 +56,9 @@ def learn_skeleton(
 
     if loss not in LOSSES:
         raise typer.BadParameter(f"expected one of {', '.join(LOSSES)}, got {loss!r}", param_hint="--loss")
+    for value, flag in ((floor_px_per_mm, "--floor-px-per-mm"), (floor_height_mm, "--floor-height-mm")):
+        if not math.isfinite(value):
+            raise typer.BadParameter(f"expected a finite number, got {value}", param_hint=flag)
 
     err = consoles.stderr()
     with Progress(TextColumn("{task.description}"), BarColumn(bar_width=None), TextColumn("{task.fields[rms]}"),

@@ -98,6 +98,10 @@ def reconstruct(
     from recon.em import EMOptions
     from recon.reconstruct import ReconstructionOptions
 
+    for value, flag in ((floor_sd_mm, "--floor-sd-mm"), (floor_height_mm, "--floor-height-mm")):
+        if not math.isfinite(value):
+            raise typer.BadParameter(f"expected a finite number of mm, got {value}", param_hint=flag)
+
     options = ReconstructionOptions(variant=variant.value, confidence_threshold=threshold,
                                     em=EMOptions(stop=stop_rule.value, max_iterations=max_iterations),
                                     segment_frames=segment_frames, chain_frames=chain_frames,

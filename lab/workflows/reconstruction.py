@@ -26,6 +26,7 @@ a :class:`~lab.errors.NumericalError` lists each segment's error.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import time
@@ -248,6 +249,27 @@ def _frame_positions(frames: np.ndarray, start: int | None, stop: int | None, st
     return positions
 
 
+def _floor_or_none(options: ReconstructionOptions, skeleton: Skeleton, skeleton_path: str, calibration_path: str,
+                   calibration_frame: str) -> ReconstructionOptions:
+    """The options with the floor switched off (and a warning saying why) where it cannot apply:
+    a skeleton definition without floor markers, or a calibration not in an arena frame (z up,
+    the floor at z = 0)."""
+    from recon.reconstruct import TEMPORAL_VARIANTS
+
+    if options.variant not in TEMPORAL_VARIANTS or options.floor_sd_mm is None:
+        return options
+    if len(skeleton.floor_markers) == 0:
+        log.warning("the skeleton run %s names no floor markers (learned before kinelab kept the feet above the "
+                    "floor, or its definition lists none): reconstructing without a floor; learn the skeleton "
+                    "again to use it", skeleton_path)
+    elif calibration_frame != "arena":
+        log.warning("the calibration %s is in the frame of a camera, not an arena frame with z up (calibrate "
+                    "with --floor-view): reconstructing without a floor", calibration_path)
+    else:
+        return options
+    return dataclasses.replace(options, floor_sd_mm=None)
+
+
 def _read_inputs(session: Session, path: Path, detections_path: str, skeleton_path: str, calibration_path: str,
                  start: int | None, stop: int | None, step: int, threshold: float, with_ensemble: bool) -> _Inputs:
     from detect.session_io import read_detection_names
@@ -385,7 +407,9 @@ def reconstruct_session(session_path: str | os.PathLike[str], *, detections_run:
         calibration_path = session.run_path("calibration", calibration_run)
         inputs = _read_inputs(session, path, detections_path, skeleton_path, calibration_path, start, stop,
                               int(step), options.confidence_threshold, skeleton_ensemble)
+        calibration_frame = str(session.read_attrs(calibration_path).get("frame", "arena"))
     skeleton, cameras = inputs.skeleton, inputs.cameras
+    options = _floor_or_none(options, skeleton, skeleton_path, calibration_path, calibration_frame)
     plan = plan_segments(len(inputs.frames), options.segment_frames, options.overlap_frames)
     space = PoseSpace.create(skeleton)
     shape = ReconstructionShape(inputs.frames, tuple((a, b) for a, b, _, _ in plan), space.n_state,
@@ -402,7 +426,7 @@ def reconstruct_session(session_path: str | os.PathLike[str], *, detections_run:
     members = len(lengths)
     uncertainty = (POOLED_UNCERTAINTY.format(members=members) if members > 1 else UNCERTAINTY) if temporal \
         else NO_UNCERTAINTY
-    floored = temporal and options.floor_sd_mm is not None and len(skeleton.floor_markers) > 0
+    floored = temporal and options.floor_sd_mm is not None
     floor_markers = [skeleton.marker_names[m] for m in skeleton.floor_markers] if floored else []
     floor_sd_mm = float(options.floor_sd_mm) if floored and options.floor_sd_mm is not None else 0.0
     first, last = int(inputs.frames[0]), int(inputs.frames[-1])

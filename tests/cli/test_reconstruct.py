@@ -514,7 +514,7 @@ def test_the_floor_is_on_by_default_recorded_and_selectable(session: Path, capsy
     common = ["-q", "reconstruct", str(session), "--stop", "40", "--max-iterations", "10"]
     assert run(common + ["--name", "floor"]) == 0
     assert run(common + ["--name", "raised", "--floor-height-mm", "8", "--floor-sd-mm", "0.5"]) == 0
-    assert run(common + ["--name", "free", "--floor-sd-mm", "0"]) == 0
+    assert run(common + ["--name", "free", "--floor-sd-mm", "0", "--floor-height-mm", "8"]) == 0   # off is off
     skeleton = load_skeleton("acm-rodent")
     feet = list(skeleton.floor_markers)
     with Session.open(session) as s:
@@ -527,5 +527,25 @@ def test_the_floor_is_on_by_default_recorded_and_selectable(session: Path, capsy
     assert np.median(lowest["free"]) < 3.0 and np.median(lowest["floor"]) < 3.0   # the true floor: z = 0
     assert np.median(lowest["raised"]) > 6.0
     capsys.readouterr()
-    assert run(["reconstruct", str(session), "--floor-sd-mm", "-1", "--name", "bad"]) == 2
-    assert "Traceback" not in capsys.readouterr().err
+    for bad in (["--floor-sd-mm", "-1"], ["--floor-sd-mm", "inf"], ["--floor-sd-mm", "nan"],
+                ["--floor-height-mm", "nan"]):
+        assert run(["reconstruct", str(session), "--name", "bad"] + bad) == 2
+        err = capsys.readouterr().err
+        assert "Traceback" not in err and bad[0] in err
+
+
+def test_a_skeleton_run_without_floor_markers_is_reconstructed_without_a_floor(
+        session: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """A skeleton learned before the floor (its stored definition lists no floor markers): the
+    run says so in a warning and records no floor."""
+    text = load_skeleton("acm-rodent").definition_toml
+    start = text.index("floor_markers")
+    old = Skeleton.from_toml(text[:start] + text[text.index("]", start) + 1:])
+    _write_skeleton(session, "old", old)
+    with caplog.at_level("WARNING", logger="lab"):
+        assert run(["reconstruct", str(session), "--skeleton", "old", "--stop", "30", "--max-iterations", "5",
+                    "--name", "old"]) == 0
+    assert any("no floor markers" in r.getMessage() and "/skeleton/old" in r.getMessage() for r in caplog.records)
+    with Session.open(session) as s:
+        attrs = s.read_attrs("/reconstruction/old")
+    assert float(attrs["floor_sd_mm"]) == 0.0 and len(attrs["floor_markers"]) == 0

@@ -107,18 +107,19 @@ def test_h_appends_the_penetrations_in_both_paths(model) -> None:
         plain = MarkerObservationModel.create(model.space, model.cameras, model.group_lengths, model.marker_offsets)
         np.testing.assert_allclose(slow[:, :-16].nan_to_num().numpy(),
                                    plain.selected(entries[:-16], compiled=False)(z).nan_to_num().numpy(), atol=1e-12)
+        pytest.importorskip("numba", reason="numba is not installed: no compiled path to compare")
         fast = model.selected(entries)
-        if fast.__class__.__name__ == "CompiledMeasurement":
-            np.testing.assert_allclose(fast(z).nan_to_num().numpy(), slow.nan_to_num().numpy(), rtol=1e-12,
-                                       atol=1e-12)
-            # the compiled M-step statistic over the floor entries: mean over the points of g^2
-            points = z[:200].reshape(20, 10, -1)
-            y = torch.zeros(20, len(entries), dtype=F64)
-            fused = fast.mean_squared_residuals(points, y)[:, -16:]
-            np.testing.assert_allclose(fused.numpy(), (expected[:200].reshape(20, 10, 16) ** 2).mean(1).numpy(),
-                                       atol=1e-12)
-    with pytest.raises(ValueError, match="after the projected"):
-        model.selected(torch.flip(entries, (0,)), compiled=False)
+        assert fast.__class__.__name__ == "CompiledMeasurement"
+        np.testing.assert_allclose(fast(z).nan_to_num().numpy(), slow.nan_to_num().numpy(), rtol=1e-12, atol=1e-12)
+        # the compiled M-step statistic over the floor entries: mean over the points of g^2
+        points = z[:200].reshape(20, 10, -1)
+        y = torch.zeros(20, len(entries), dtype=F64)
+        fused = fast.mean_squared_residuals(points, y)[:, -16:]
+        np.testing.assert_allclose(fused.numpy(), (expected[:200].reshape(20, 10, 16) ** 2).mean(1).numpy(),
+                                   atol=1e-12)
+    for compiled in (True, False):                 # the same rule on both paths
+        with pytest.raises(ValueError, match="after the projected"):
+            model.selected(torch.flip(entries, (0,)), compiled=compiled)
 
 
 def test_em_keeps_the_fixed_variances_and_leaves_them_out_of_the_change() -> None:
@@ -190,6 +191,29 @@ def test_a_raised_floor_lifts_the_feet_onto_it(rodent, simulated) -> None:
     assert np.median(lowest_raised) > 6.0 and lowest_raised.min() > 4.0  # on the raised one, within a few sd
     # the floor entries are no part of the learned R that is stored
     assert raised.segments[0].noise.observation_variance.shape == none.segments[0].noise.observation_variance.shape
+
+
+def test_the_torch_path_chains_and_per_frame_variants_with_a_raised_floor(rodent, simulated,
+                                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    """The compiled smoother and the torch path give the same floored reconstruction; chains
+    smoothed side by side get the floor too; the per-frame variants ignore it."""
+    raised = dict(floor_height_mm=8.0, floor_sd_mm=0.5)
+    compiled = _reconstruct(rodent, simulated, **raised)
+    chains = _reconstruct(rodent, simulated, chain_frames=30, chain_overlap=10, **raised)
+    feet = list(rodent.floor_markers)
+    assert np.median(chains.markers[:, feet, 2].min(axis=1)) > 6.0
+    cameras, det, truth = simulated
+    few = slice(0, 12)
+    per_frame = [reconstruct(rodent, cameras, det.frames[few], det.uv[few], det.confidence[few], truth["group_lengths"],
+                             truth["marker_offsets"], options=ReconstructionOptions(variant="joint-angle", **floor))
+                 for floor in (raised, {"floor_sd_mm": None})]
+    np.testing.assert_array_equal(per_frame[0].joints, per_frame[1].joints)
+    import recon.measurement
+
+    monkeypatch.setattr(recon.measurement, "compiled_measurement", lambda tables, entries: None)
+    torch_path = _reconstruct(rodent, simulated, **raised)
+    assert torch_path.segments[0].iterations == compiled.segments[0].iterations
+    np.testing.assert_allclose(torch_path.joints, compiled.joints, atol=1e-6)
 
 
 def test_the_simulated_feet_never_go_below_the_floor(rodent) -> None:
