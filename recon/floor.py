@@ -39,8 +39,8 @@ if TYPE_CHECKING:                 # torch is imported where it is used: the CLI 
 FLOOR_HEIGHT_MM = 0.0
 #: Depth below the floor that costs one unit of the smoother's pseudo-observation, mm: the
 #: scale of the measured feet's own scatter about the floor on the published rig (triangulated
-#: table_2 feet: manual labels 1st percentile -5 to 0 mm, median +1 to +2 mm; confident
-#: DeepLabCut detections 5th percentile -6 to -1 mm).
+#: table_2 feet: the labelled frames' lowest foot marker 1st / 5th percentile -5.7 / -2.9 mm, median
+#: +0.9 mm; confident DeepLabCut detections' 5th percentile -6.0 to +2.6 mm per foot marker).
 FLOOR_SD_MM = 3.0
 #: Skeleton learning's floor term: a foot 1 mm below the floor costs as much as a label this
 #: many px off (``recon.learn.LearningOptions.floor_px_per_mm``).

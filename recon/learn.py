@@ -117,8 +117,8 @@ class LearningOptions:
         marker is below the floor, mm (:mod:`recon.floor`): a foot 1 mm below costs as much as
         a label 1 px off. With that weight the lowest feet of table_2's labelled poses reach
         about as far below the floor as the triangulated labels themselves (5th percentile
-        about -3 mm); without the floor the fit puts them up to 19 mm below it, with the same
-        label error (``benchmarks/RESULTS.md``, "The floor"). The polish's objective, its
+        -4.1 mm against the labels' -2.9 mm); without the floor the fit puts them up to 19 mm
+        below it, with the same label error (``benchmarks/RESULTS.md``, "The floor"). The polish's objective, its
         history and its stall rule include this term; the fresh starts between the polishes
         compare poses by their label error alone. None: no floor (the specification's
         objective; also when the skeleton names no floor markers).
