@@ -105,7 +105,9 @@ def test_hello_ping_and_sigterm(start_sim) -> None:  # type: ignore[no-untyped-d
 
 def test_2000_triggers_at_500hz_exact(start_sim) -> None:  # type: ignore[no-untyped-def]
     sim = start_sim()
-    with tl.TeensyLink.open(sim.port) as link:
+    # the subject is exactness, not the stall guard (tested below): a CI machine that pauses
+    # both processes for 0.5 s (seen once, 1577 of 2000 triggers in) must not end the run
+    with tl.TeensyLink.open(sim.port, min_stall_s=2.0) as link:
         link.hello()
         status, rec = run_and_stop(link, 500, 2000)
     assert status.state == tp.State.DONE
