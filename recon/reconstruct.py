@@ -117,8 +117,11 @@ class ReconstructionOptions:
         The temporal variants keep the skeleton's floor markers (the feet) above the floor
         ``z = floor_height_mm`` (arena frame, mm) with one pseudo-observation per floor
         marker and frame, ``min(0, z - floor_height_mm) / floor_sd_mm`` observed as 0 with
-        unit variance (:mod:`recon.floor`; not learned by EM). None: no floor (acm-model.md
-        section 6 as written; also when the skeleton names no floor markers).
+        unit variance (:mod:`recon.floor`; not learned by EM, left out of the stopping rule's
+        parameter change; the recorded log-likelihood includes them). A frame without
+        detections is then a pure prediction unless its prediction reaches below the floor.
+        None: no floor (acm-model.md section 6 as written; also when the skeleton names no
+        floor markers).
     """
 
     variant: Variant = "acm"

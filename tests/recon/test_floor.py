@@ -148,12 +148,16 @@ def test_em_keeps_the_fixed_variances_and_leaves_them_out_of_the_change() -> Non
     assert relative_parameter_change(old, new, fixed) == 0.0
 
 
+def _simulate(tmp_path_factory: pytest.TempPathFactory, frames: int, labels: int, seed: int) -> Path:
+    path = tmp_path_factory.mktemp("floor") / "session.h5"
+    assert run(["-q", "simulate", "--rig", str(ROOT / "rigs" / "sim-4cam.toml"), "-n", str(frames), "--labels",
+                str(labels), "--seed", str(seed), "--out", str(path)]) == 0
+    return path
+
+
 @pytest.fixture(scope="module")
 def simulated(tmp_path_factory: pytest.TempPathFactory):
-    path = tmp_path_factory.mktemp("floor") / "session.h5"
-    assert run(["-q", "simulate", "--rig", str(ROOT / "rigs" / "sim-4cam.toml"), "-n", "80", "--labels", "0",
-                "--seed", "5", "--out", str(path)]) == 0
-    with Session.open(path) as s:
+    with Session.open(_simulate(tmp_path_factory, 80, 0, 5)) as s:
         truth = {k: s.read_array(f"/ground_truth/sim/{k}").data for k in ("joints", "markers", "group_lengths",
                                                                            "marker_offsets")}
         return read_calibration(s, "truth"), read_detections(s, "sim"), truth
@@ -226,10 +230,7 @@ def test_the_simulated_feet_never_go_below_the_floor(rodent) -> None:
 
 @pytest.fixture(scope="module")
 def labelled(tmp_path_factory: pytest.TempPathFactory):
-    path = tmp_path_factory.mktemp("floor-learn") / "session.h5"
-    assert run(["-q", "simulate", "--rig", str(ROOT / "rigs" / "sim-4cam.toml"), "-n", "400", "--labels", "25",
-                "--seed", "11", "--out", str(path)]) == 0
-    with Session.open(path) as s:
+    with Session.open(_simulate(tmp_path_factory, 400, 25, 11)) as s:
         return read_calibration(s, "truth"), read_labels(s, "sim")
 
 
