@@ -109,14 +109,21 @@ class ReprojectionProblem:
         flat = flat.index_copy(1, self.free, poses[:, 3:] * s.rotation_rad)
         return lengths, offsets, root, flat.reshape(poses.shape[0], -1, 3)
 
-    def residuals(self, glob: torch.Tensor, poses: torch.Tensor) -> torch.Tensor:
-        """(F, M, C, 2) weighted residuals, 0 where unobserved or behind a camera.
+    def markers(self, glob: torch.Tensor, poses: torch.Tensor) -> torch.Tensor:
+        """(F, M, 3) mm: every frame's markers (differentiable)."""
+        lengths, offsets, root, rotations = self.decode(glob, poses)
+        tree = self.jac.tree
+        return tree.markers(tree.forward(root, rotations, tree.bone_lengths(lengths)), offsets)
+
+    def residuals(self, glob: torch.Tensor, poses: torch.Tensor, markers: torch.Tensor | None = None
+                  ) -> torch.Tensor:
+        """(F, M, C, 2) weighted residuals, 0 where unobserved or behind a camera (``markers``:
+        :meth:`markers` of the same arguments, when the caller has them already).
 
         Differentiable (autograd): the masked entries get zero gradient, not NaN.
         """
-        lengths, offsets, root, rotations = self.decode(glob, poses)
-        tree = self.jac.tree
-        markers = tree.markers(tree.forward(root, rotations, tree.bone_lengths(lengths)), offsets)
+        if markers is None:
+            markers = self.markers(glob, poses)
         uv = project_torch(markers, self.cameras).uv_px
         keep = (self.sqrt_w[..., None] > 0) & torch.isfinite(uv)
         return torch.where(keep, (uv - self.observed) * self.sqrt_w[..., None], torch.zeros((), dtype=F64))

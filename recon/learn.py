@@ -41,7 +41,6 @@ from recon.camera import CameraSet
 from recon.gauss_newton import ReprojectionProblem, Scales, levenberg_marquardt
 from recon.floor import FLOOR_HEIGHT_MM, FLOOR_PX_PER_MM, FloorConstraint
 from recon.initialise import initial_poses, neutral_rotations, typical_rotations
-from recon.kinematics import KinematicTree
 from recon.skeleton import Skeleton
 
 log = logging.getLogger(__name__)
@@ -309,7 +308,6 @@ class _Objective:
         self.layout = layout
         self.soft_l1_px = float(soft_l1_px)  # 0: mean squared error
         self.floor = floor                     # None: no floor term (set for the polish)
-        self._tree = KinematicTree(problem.skeleton)
         self.mask = (problem.sqrt_w > 0)  # (F, M, C)
         self.count = int(self.mask.sum())
         self.evaluations = 0
@@ -323,21 +321,16 @@ class _Objective:
         """(F, M, C) squared pixel distance of every observation (0 where unobserved)."""
         return self.problem.residuals(*self.split(x)).square().sum(-1)
 
-    def floor_penalty(self, x: torch.Tensor, floor: FloorConstraint) -> torch.Tensor:
-        """Sum over the labelled poses and floor markers of ``g**2``, px^2 (``floor.sd_mm`` is
-        the depth below the floor, mm, that costs 1 px^2)."""
-        lengths, offsets, root, rotations = self.problem.decode(*self.split(x))
-        geometry = self._tree.forward(root, rotations, self._tree.bone_lengths(lengths))
-        return floor.penetration(self._tree.markers(geometry, offsets)).square().sum()
-
     def __call__(self, x_np: np.ndarray) -> tuple[float, np.ndarray]:
         self.evaluations += 1
         x = torch.tensor(x_np, dtype=F64, requires_grad=True)
-        squared = self.squared_errors(x)
+        glob, poses = self.split(x)
+        markers = self.problem.markers(glob, poses)
+        squared = self.problem.residuals(glob, poses, markers).square().sum(-1)
         f2 = self.soft_l1_px ** 2
         total = squared.sum() if f2 == 0 else (2 * f2 * (torch.sqrt(1 + squared / f2) - 1)).sum()
-        if self.floor is not None:
-            total = total + self.floor_penalty(x, self.floor)
+        if self.floor is not None:           # (depth below the floor / sd)^2, px^2 (sd = 1 / px per mm)
+            total = total + self.floor.penetration(markers).square().sum()
         loss = total / self.count
         loss.backward()
         value = float(loss.detach())
