@@ -36,33 +36,28 @@ SEQUENCES = (("labels_dlc_081600_082400", 81600, 82400), ("labels_dlc_114800_115
 
 
 def _feet_heights(session: Path, run: str) -> dict:
-    """Percentiles (1, 5, 25, 50) of the lowest foot marker's height in the labelled poses, mm."""
+    """Percentiles (1, 5, 25, 50) of the lowest foot marker's height in the labelled poses, mm,
+    and the run's label fit."""
     import torch
 
     from lab.session import Session
     from recon.kinematics import KinematicTree
+    from recon.learn import ResidualStatistics
+    from recon.session_io import read_learned_skeleton
     from recon.skeleton import Skeleton
 
     with Session.open(session) as s:
-        group = f"/skeleton/{run}"
-        skeleton = Skeleton.from_toml(_text(s, f"{group}/definition_toml"))
-        arrays = {k: torch.tensor(s.read_array(f"{group}/{k}").data)
-                  for k in ("root_position", "rotations", "group_lengths", "marker_offsets")}
-        errors = s.read_array(f"{group}/errors").data
+        text, lengths, offsets = read_learned_skeleton(s, run)
+        root, rotations, errors = (s.read_array(f"/skeleton/{run}/{k}").data
+                                   for k in ("root_position", "rotations", "errors"))
+    skeleton = Skeleton.from_toml(text)
     tree = KinematicTree(skeleton)
-    geometry = tree.forward(arrays["root_position"], arrays["rotations"], tree.bone_lengths(arrays["group_lengths"]))
-    markers = tree.markers(geometry, arrays["marker_offsets"]).numpy()
+    geometry = tree.forward(torch.tensor(root), torch.tensor(rotations), tree.bone_lengths(torch.tensor(lengths)))
+    markers = tree.markers(geometry, torch.tensor(offsets)).numpy()
     lowest = markers[:, skeleton.floor_markers, 2].min(axis=1)
-    e = errors[np.isfinite(errors)]
+    fit = ResidualStatistics.of(errors)
     return {"lowest_foot_mm_q01_q05_q25_q50": np.round(np.percentile(lowest, [1, 5, 25, 50]), 1).tolist(),
-            "fit_mean_median_rmse_px": [round(float(e.mean()), 3), round(float(np.median(e)), 3),
-                                        round(float(np.sqrt((e ** 2).mean())), 3)]}
-
-
-def _text(s, path: str) -> str:
-    value = s.read_array(path).data
-    value = value.item() if hasattr(value, "item") else value
-    return value.decode() if isinstance(value, bytes) else str(value)
+            "fit_mean_median_rmse_px": [round(fit.mean, 3), round(fit.median, 3), round(fit.rmse, 3)]}
 
 
 def _labels_lowest_foot(session: Path) -> list[float]:
@@ -78,8 +73,8 @@ def _labels_lowest_foot(session: Path) -> list[float]:
         cameras = read_calibration(s, "acm")
     index = [labels.marker_names.index(skeleton.marker_names[m]) for m in skeleton.floor_markers]
     points = triangulate(labels.uv.transpose(0, 2, 1, 3), cameras, min_cameras=2)[:, index, 2]
-    lowest = np.nanmin(np.where(np.isfinite(points), points, np.nan), axis=1)
-    lowest = lowest[np.isfinite(lowest)]
+    seen = np.isfinite(points).any(axis=1)
+    lowest = np.nanmin(points[seen], axis=1)
     return np.round(np.percentile(lowest, [1, 5, 25, 50]), 1).tolist()
 
 

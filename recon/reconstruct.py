@@ -391,8 +391,8 @@ def _temporal_segment(problem: _SegmentProblem, owned: slice, options: Reconstru
     n_floor = model.n_floor
     y_frames = torch.cat([y_frames, torch.zeros(T, n_floor, dtype=F64)], 1)
     observed_frames = torch.cat([observed_frames, torch.ones(T, n_floor, dtype=torch.bool)], 1)
-    fixed = torch.arange(d + n_floor) >= d
-    d += n_floor
+    width = d + n_floor
+    fixed = torch.arange(width) >= d
 
     measure = model.selected(torch.cat([keep_index, model.floor_entries]))
 
@@ -400,13 +400,13 @@ def _temporal_segment(problem: _SegmentProblem, owned: slice, options: Reconstru
     chains = plan_chains(T, options.chain_frames, options.chain_overlap)
     length = max(p1 - p0 for _, _, p0, p1 in chains)
     K = len(chains)
-    y = torch.full((K, length, d), float("nan"), dtype=F64)
-    observed = torch.zeros((K, length, d), dtype=torch.bool)
+    y = torch.full((K, length, width), float("nan"), dtype=F64)
+    observed = torch.zeros((K, length, width), dtype=torch.bool)
     real = torch.zeros((K, length), dtype=torch.bool)
     for k, (_, _, p0, p1) in enumerate(chains):
         y[k, :p1 - p0], observed[k, :p1 - p0], real[k, :p1 - p0] = y_frames[p0:p1], observed_frames[p0:p1], True
     mu0 = torch.stack([_initial_state(problem, slice(p0, p1)) for _, _, p0, p1 in chains])
-    initial = NoiseParameters.isotropic(mu0, d, options.initial_variance)
+    initial = NoiseParameters.isotropic(mu0, width, options.initial_variance)
     initial = NoiseParameters.create(initial.initial_mean, initial.initial_covariance,
                                      initial.transition_covariance,
                                      torch.where(fixed, 1.0, initial.observation_variance))
@@ -430,7 +430,7 @@ def _temporal_segment(problem: _SegmentProblem, owned: slice, options: Reconstru
         covariance[s0:s1] = smoothed.covariance[k, 1 + s0 - p0:1 + s1 - p0]
     out = _finish(problem, owned, mean, covariance, options)
     full_r = torch.full((model.n_observations,), options.initial_variance, dtype=F64)
-    full_r[keep_index] = result.parameters.observation_variance[:d - n_floor]
+    full_r[keep_index] = result.parameters.observation_variance[:d]
     noise = NoiseParameters.create(result.parameters.initial_mean[0], result.parameters.initial_covariance[0],
                                    result.parameters.transition_covariance, full_r)
     out.update(noise=noise, observed_dimensions=keep.numpy(), log_likelihood=result.log_likelihood,

@@ -428,7 +428,7 @@ def reconstruct_session(session_path: str | os.PathLike[str], *, detections_run:
         else NO_UNCERTAINTY
     floored = temporal and options.floor_sd_mm is not None
     floor_markers = [skeleton.marker_names[m] for m in skeleton.floor_markers] if floored else []
-    floor_sd_mm = float(options.floor_sd_mm) if floored and options.floor_sd_mm is not None else 0.0
+    floor_sd_mm = float(options.floor_sd_mm or 0.0) if floored else 0.0     # 0: no floor
     first, last = int(inputs.frames[0]), int(inputs.frames[-1])
     parameters = {"detections": detections_path, "skeleton": skeleton_path, "calibration": calibration_path,
                   "name": name, "variant": options.variant, "start": first, "stop": last + 1, "step": int(step),

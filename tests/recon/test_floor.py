@@ -35,11 +35,16 @@ def rodent() -> Skeleton:
     return load_skeleton("acm-rodent")
 
 
-def _without_floor(skeleton: Skeleton) -> Skeleton:
+def _with_floor_line(skeleton: Skeleton, line: str) -> str:
+    """The skeleton's definition text with its ``floor_markers = [...]`` entry replaced by ``line``."""
     text = skeleton.definition_toml
     start = text.index("floor_markers")
     stop = text.index("]", start) + 1
-    return Skeleton.from_toml(text[:start] + text[stop:])
+    return text[:start] + line + text[stop:]
+
+
+def _without_floor(skeleton: Skeleton) -> Skeleton:
+    return Skeleton.from_toml(_with_floor_line(skeleton, ""))
 
 
 def test_the_rodent_keeps_its_feet_on_the_floor(rodent) -> None:
@@ -53,11 +58,8 @@ def test_the_rodent_keeps_its_feet_on_the_floor(rodent) -> None:
 @pytest.mark.parametrize("listed, message", [('["paw_front_L", "nose"]', r"floor_markers\[1\].*unknown marker 'nose'"),
                                              ('["toe_L_001", "toe_L_001"]', r"floor_markers\[1\].*listed twice")])
 def test_a_bad_floor_marker_list_is_refused_by_name(rodent, listed: str, message: str) -> None:
-    text = rodent.definition_toml
-    start = text.index("floor_markers")
-    stop = text.index("]", start) + 1
     with pytest.raises(ConfigError, match=message):
-        Skeleton.from_toml(text[:start] + f"floor_markers = {listed}" + text[stop:])
+        Skeleton.from_toml(_with_floor_line(rodent, f"floor_markers = {listed}"))
 
 
 def test_penetration_is_the_depth_below_the_floor_in_sds(rodent) -> None:
